@@ -130,14 +130,15 @@ def expected_final_count(capacity, batch_size, entry, learning_starts=0):
 def worst_drop_of_mean(familiarity, checkpoints=20):
     """Smallest standardised change of E[F_i] between consecutive checkpoints of each lifetime.
 
-    For each tracked transition, `checkpoints` evenly spaced steps between the first and last step
-    where any run has F defined (its lifetime, cut at the simulated steps), are compared pairwise in order; for the runs where F is defined at the earlier
-    checkpoint, z = mean(F(t2) - F(t1)) / its standard error (paired across runs, so the common
-    c_max noise cancels). Theorem 1's monotone expectation predicts z >= 0 up to noise; the return
-    value is min z (0.0 where no pair has data or all differences are zero).
+    familiarity is [runs, len(tracked), steps] as from simulate_familiarity. For each tracked
+    transition, `checkpoints` evenly spaced steps from the first to the last step where any run has
+    F defined are compared in order. Over the runs where F is defined at the earlier checkpoint,
+    z = mean(F(t2) - F(t1)) / its standard error, paired across runs so the shared c_max noise
+    cancels. Theorem 1 predicts z >= 0 up to noise. Returns min z over all pairs (z = 0 where all
+    differences of a pair are zero; NaN where no pair has data).
     """
-    runs, n_tracked, steps = familiarity.shape
-    worst = 0.0
+    n_tracked = familiarity.shape[1]
+    worst = np.nan
     for j in range(n_tracked):
         defined = np.flatnonzero(~np.isnan(familiarity[:, j, :]).all(axis=0))
         if defined.size < 2:
@@ -153,5 +154,5 @@ def worst_drop_of_mean(familiarity, checkpoints=20):
         se = np.nanstd(diff[:, usable], axis=0, ddof=1) / np.sqrt(n[usable])
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.where(se > 0, mean / se, np.where(mean < 0, -np.inf, 0.0))
-        worst = min(worst, float(z.min()))
+        worst = float(np.fmin(worst, z.min()))
     return worst
