@@ -123,6 +123,7 @@ def check_args(args: Args) -> None:
 def make_env(env_id, seed, capture_video=False, run_name=None):
     def thunk():
         if capture_video:
+            os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen on a headless machine
             env = gym.make(env_id, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
@@ -355,6 +356,13 @@ class TrainingDiverged(Exception):
     pass
 
 
+def stop_if_diverged(nonfinite, global_step, run_dir):
+    """Reads the device-side flag set by any NaN or inf loss (one host sync)."""
+    if nonfinite.item():
+        raise TrainingDiverged(f"training diverged by step {global_step}: a critic or actor loss is NaN or inf "
+                               f"(the logs so far are in {run_dir})")
+
+
 def train(args: Args):
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     random.seed(args.seed)
@@ -366,11 +374,14 @@ def train(args: Args):
     try:
         env = make_env(args.env_id, args.seed, args.capture_video, run_name)()
         eval_env = make_env(args.env_id, args.seed + 100)()
-    except gym.error.Error as e:
+    except (gym.error.Error, ImportError) as e:  # ImportError: an id "module:Env" naming a missing module
         raise UsageError(f"--env-id {args.env_id}: {e}") from None
     if not isinstance(env.action_space, gym.spaces.Box):
         raise UsageError(f"--env-id {args.env_id} has {type(env.action_space).__name__} actions; AEQ-TD3 needs "
                          "continuous (Box) actions")
+    if not isinstance(env.observation_space, gym.spaces.Box):
+        raise UsageError(f"--env-id {args.env_id} has {type(env.observation_space).__name__} observations; "
+                         "AEQ-TD3 needs flat (Box) observations")
     if args.track:
         try:
             import wandb
@@ -385,6 +396,8 @@ def train(args: Args):
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
     run_dir = f"runs/{run_name}"
+    if os.path.exists(run_dir):  # never write into another run's logs
+        raise UsageError(f"{run_dir} already exists: a run with this env, name and seed started this second")
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     eval_file = open(f"{run_dir}/evaluations.csv", "w", newline="")
@@ -395,7 +408,7 @@ def train(args: Args):
 
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
-    nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read only when logging
+    nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read only when logging or evaluating
     stats, actor_loss = {}, None
     start_time = time.time()
     progress = tqdm(range(args.total_timesteps), disable=not sys.stdout.isatty(), mininterval=1.0)
@@ -423,9 +436,7 @@ def train(args: Args):
                     nonfinite |= ~torch.isfinite(actor_loss)
                     agent.update_targets()
                 if global_step % LOG_EVERY == 0:
-                    if nonfinite.item():
-                        raise TrainingDiverged(f"training diverged by step {global_step}: a critic or actor loss "
-                                               f"is NaN or inf (logs so far are in {run_dir})")
+                    stop_if_diverged(nonfinite, global_step, run_dir)
                     for name, value in stats.items():
                         writer.add_scalar(name, value.item(), global_step)
                     writer.add_scalar("aeq/max_count", rb.max_count.item(), global_step)
@@ -435,14 +446,14 @@ def train(args: Args):
                     writer.add_scalar("charts/SPS", sps, global_step)
 
             if (global_step + 1) % args.eval_frequency == 0:
+                stop_if_diverged(nonfinite, global_step, run_dir)  # never evaluate (and record) a diverged actor
                 returns, lengths = evaluate(agent.actor, eval_env, args.eval_episodes, device)
                 eval_csv.writerow([global_step + 1, returns.mean(), returns.std(), lengths.mean()])
                 eval_file.flush()
                 eval_means.append(returns.mean())
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
 
-        if nonfinite.item():
-            raise TrainingDiverged(f"training diverged: a critic or actor loss is NaN or inf (logs in {run_dir})")
+        stop_if_diverged(nonfinite, args.total_timesteps, run_dir)
         # the paper's score: the mean of the last 10 evaluations
         final_score = float(np.mean(eval_means[-10:]))
         writer.add_scalar("eval/final_score", final_score, args.total_timesteps)

@@ -1,0 +1,100 @@
+"""Shared fixtures for the AEQ tests.
+
+SCRIPTS lists the single-file algorithms that share the ReplayBuffer, ensemble_target, CriticEnsemble,
+check_args, step_env and the command-line conventions. Add "aeq_sac" here once it exists and every shared
+check runs over it too. Checks that only hold for TD3 (the actor loss over all N critics, target policy
+smoothing, AEQTD3's update methods) use the `td3` fixture instead.
+"""
+import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPTS = ["aeq_td3"]
+TD3_SCRIPT = "aeq_td3"
+
+# A valid run that is as small as a Hopper run can be: 200 steps, learning from step 100, an evaluation of one
+# episode every 100 steps (2 rows). Scripts in SCRIPTS accept all of these flags.
+TINY_ARGS = [
+    "--env-id", "Hopper-v5",
+    "--total-timesteps", "200",
+    "--learning-starts", "100",
+    "--eval-frequency", "100",
+    "--eval-episodes", "1",
+    "--buffer-size", "1000",
+    "--batch-size", "32",
+    "--num-q", "3",
+]
+
+
+def script_path(name):
+    return ROOT / f"{name}.py"
+
+
+def subprocess_env():
+    env = dict(os.environ)
+    # the machine has 2 shared cores and several runs go in parallel: one intra-op thread per run is faster
+    env["OMP_NUM_THREADS"] = "1"
+    env["MKL_NUM_THREADS"] = "1"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _run_script(name, args, cwd, timeout=180):
+    """Runs `python <name>.py args...` in `cwd`; returns the CompletedProcess (text stdout / stderr)."""
+    return subprocess.run([sys.executable, str(script_path(name)), *map(str, args)], cwd=cwd,
+                          env=subprocess_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def _popen_script(name, args, cwd):
+    return subprocess.Popen([sys.executable, str(script_path(name)), *map(str, args)], cwd=cwd,
+                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _find_run_dir(cwd):
+    """The one run directory a script wrote under cwd/runs."""
+    runs = Path(cwd) / "runs"
+    assert runs.is_dir(), f"no runs/ directory in {cwd}"
+    dirs = [d for d in runs.iterdir() if d.is_dir()]
+    assert len(dirs) == 1, f"expected one run directory under {runs}, found {dirs}"
+    return dirs[0]
+
+
+@pytest.fixture(scope="session", params=SCRIPTS)
+def script_name(request):
+    return request.param
+
+
+@pytest.fixture(scope="session")
+def algo(script_name):
+    """The algorithm module (aeq_td3, later aeq_sac) for the checks that hold for every script."""
+    return importlib.import_module(script_name)
+
+
+@pytest.fixture(scope="session")
+def td3():
+    return importlib.import_module(TD3_SCRIPT)
+
+
+@pytest.fixture(scope="session")
+def run_script():
+    return _run_script
+
+
+@pytest.fixture(scope="session")
+def popen_script():
+    return _popen_script
+
+
+@pytest.fixture(scope="session")
+def find_run_dir():
+    return _find_run_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_args():
+    return list(TINY_ARGS)

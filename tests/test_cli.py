@@ -1,0 +1,235 @@
+"""The command line, end to end, in subprocesses (the script's absolute path, cwd = a temporary directory).
+
+Shared checks run over every script in SCRIPTS; loading the checkpoint into Actor is TD3 only.
+Training runs are few and tiny (TINY_ARGS: 200 Hopper steps) and run in parallel where they are independent.
+"""
+import csv
+import math
+import signal
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+AEQ_SCALARS = ["aeq/penalty", "aeq/familiarity", "aeq/max_count", "aeq/uncertainty", "aeq/ensemble_mean_q"]
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+def scalars(run_dir):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def assert_clean_failure(proc, needle):
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0, out
+    assert needle in proc.stderr, proc.stderr
+    assert "Traceback" not in out, out
+
+
+def arg_value(args, flag):
+    return int(args[args.index(flag) + 1])
+
+
+# ------------------------------------------------------------------------------- smoke and reproducibility
+
+@pytest.fixture(scope="module")
+def runs(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
+    """Three tiny runs in parallel: seed 1 twice (with --save-model) and seed 2."""
+    specs = {"a": ["--seed", "1", "--save-model"], "b": ["--seed", "1", "--save-model"], "c": ["--seed", "2"]}
+    cwds = {k: tmp_path_factory.mktemp(f"run_{k}") for k in specs}
+    with ThreadPoolExecutor(3) as pool:
+        futures = {k: pool.submit(run_script, script_name, tiny_args + extra, cwds[k]) for k, extra in specs.items()}
+        procs = {k: f.result() for k, f in futures.items()}
+    for k, proc in procs.items():
+        assert proc.returncode == 0, f"run {k} failed:\n{proc.stdout}\n{proc.stderr}"
+        assert "Traceback" not in proc.stderr
+    return {k: (procs[k], find_run_dir(cwds[k])) for k in specs}
+
+
+def test_smoke_run_writes_evaluations_csv(runs, tiny_args):
+    _, run_dir = runs["a"]
+    header, rows = read_csv(run_dir / "evaluations.csv")
+    assert header[:3] == ["global_step", "return_mean", "return_std"]
+    total, freq = arg_value(tiny_args, "--total-timesteps"), arg_value(tiny_args, "--eval-frequency")
+    assert [int(r[0]) for r in rows] == list(range(freq, total + 1, freq))  # one row per evaluation
+    for r in rows:
+        assert len(r) == len(header)
+        assert math.isfinite(float(r[1])) and float(r[2]) >= 0
+
+
+def test_smoke_run_prints_final_score(runs):
+    proc, run_dir = runs["a"]
+    _, rows = read_csv(run_dir / "evaluations.csv")
+    lines = [line for line in proc.stdout.splitlines() if "final score" in line]
+    assert len(lines) == 1, proc.stdout
+    printed = float(lines[0].rsplit(":", 1)[1])
+    expected = np.mean([float(r[1]) for r in rows][-10:])  # the paper's score: mean of the last 10 evaluations
+    assert printed == pytest.approx(expected, abs=0.006)
+
+
+def test_smoke_run_logs_aeq_scalars(runs, tiny_args):
+    _, run_dir = runs["a"]
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    logged = scalars(run_dir)
+    for tag in AEQ_SCALARS:
+        assert logged.get(tag), f"{tag} missing from TensorBoard logs: {sorted(logged)}"
+        assert all(math.isfinite(v) for _, v in logged[tag]), tag
+    assert all(0 <= v < 1 for _, v in logged["aeq/familiarity"])
+    assert all(v >= 1 and v == int(v) for _, v in logged["aeq/max_count"])
+    assert all(v >= 0 for _, v in logged["aeq/uncertainty"])
+    assert all(v >= 0 for _, v in logged["aeq/penalty"])  # aeq's default betas are >= 0
+    # the evaluations are in TensorBoard too, at the CSV's steps
+    _, rows = read_csv(run_dir / "evaluations.csv")
+    assert [s for s, _ in logged["eval/return_mean"]] == [int(r[0]) for r in rows]
+    np.testing.assert_allclose([v for _, v in logged["eval/return_mean"]], [float(r[1]) for r in rows], rtol=1e-5)
+
+
+def test_same_seed_reproduces_and_other_seed_differs(runs):
+    a, b, c = ((runs[k][1] / "evaluations.csv").read_bytes() for k in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_checkpoint_loads_into_actor_and_critics_td3(runs, script_name, td3):
+    if script_name != "aeq_td3":
+        pytest.skip("TD3's Actor")
+    _, run_dir = runs["a"]
+    models = [p for p in run_dir.iterdir() if p.name != "evaluations.csv" and not p.name.startswith("events.")]
+    assert len(models) == 1, models
+    ckpt = torch.load(models[0], map_location="cpu", weights_only=True)
+    args = ckpt["args"]
+    assert args["seed"] == 1 and args["num_q"] == 3 and args["env_id"] == "Hopper-v5"
+    env = td3.make_env(args["env_id"], 0)()
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor = td3.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
+    actor.load_state_dict(ckpt["actor"])
+    qf = td3.CriticEnsemble(args["num_q"], obs_dim, act_dim)
+    qf.load_state_dict(ckpt["qf"])
+    env.reset(seed=0)
+    returns, lengths = td3.evaluate(actor, env, 1, "cpu")
+    assert returns.shape == (1,) and np.isfinite(returns).all() and lengths[0] >= 1
+    obs = torch.zeros(4, obs_dim)
+    assert qf(obs, actor(obs)).shape == (4, 3)
+    env.close()
+
+
+def test_capture_video_writes_videos(script_name, tiny_args, run_script, find_run_dir, tmp_path):
+    # MuJoCo renders headless: the script defaults MUJOCO_GL to egl when asked for videos
+    proc = run_script(script_name, tiny_args + ["--capture-video"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_name = find_run_dir(tmp_path).name
+    assert list((tmp_path / "videos" / run_name).glob("*.mp4")), proc.stderr
+
+
+# ------------------------------------------------------------------------------- bad input
+
+BAD_INPUTS = [
+    ("discrete-actions", ["--env-id", "CartPole-v1"], "--env-id"),
+    ("unknown-env", ["--env-id", "NoSuchEnv-v0"], "--env-id"),
+    # gymnasium's "module:EnvName" ids import the module first: a missing one is an unknown env id too
+    ("unknown-env-module", ["--env-id", "no_such_module:NoSuchEnv-v0"], "--env-id"),
+    ("zero-total-timesteps", ["--total-timesteps", "0"], "--total-timesteps"),
+    ("negative-buffer-size", ["--buffer-size", "-1"], "--buffer-size"),
+    ("zero-batch-size", ["--batch-size", "0"], "--batch-size"),
+    ("zero-num-q", ["--num-q", "0"], "--num-q"),
+    ("batch-larger-than-buffer", ["--batch-size", "2000", "--buffer-size", "1000"], "--batch-size"),
+    ("learning-starts-at-the-end", ["--learning-starts", "200"], "--learning-starts"),
+    ("aeq-with-one-critic", ["--q-target", "aeq", "--num-q", "1"], "--num-q"),
+    ("nf-with-one-critic", ["--q-target", "nf", "--num-q", "1"], "--num-q"),
+    ("rf-with-one-critic", ["--q-target", "rf", "--num-q", "1"], "--num-q"),
+    ("redq-num-min-above-num-q", ["--q-target", "redq", "--num-q", "3", "--num-min", "4"], "--num-min"),
+    ("unknown-q-target", ["--q-target", "median"], "--q-target"),
+    ("gamma-zero", ["--gamma", "0"], "--gamma"),
+    ("gamma-above-one", ["--gamma", "1.5"], "--gamma"),
+    ("beta-b-nan", ["--beta-b", "nan"], "--beta-b"),
+    ("learning-rate-inf", ["--learning-rate", "inf"], "--learning-rate"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_runs(script_name, tiny_args, run_script, tmp_path_factory):
+    """All bad-input runs at once, 3 at a time (each is a Python + torch start that fails before training)."""
+    cwds = {name: tmp_path_factory.mktemp(name) for name, _, _ in BAD_INPUTS}
+    with ThreadPoolExecutor(3) as pool:
+        futures = {name: pool.submit(run_script, script_name, tiny_args + extra, cwds[name], 120)
+                   for name, extra, _ in BAD_INPUTS}
+        return {name: (f.result(), cwds[name]) for name, f in futures.items()}
+
+
+@pytest.mark.parametrize("name,extra,flag", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
+def test_bad_input_fails_cleanly_before_training(bad_runs, name, extra, flag):
+    proc, cwd = bad_runs[name]
+    assert_clean_failure(proc, flag)
+    assert not (Path(cwd) / "runs").exists(), "a run directory was created for a run that never started"
+
+
+# ------------------------------------------------------------------------------- divergence and Ctrl-C
+
+def test_diverging_training_stops_cleanly(script_name, tiny_args, run_script, find_run_dir, tmp_path):
+    # Adam with lr 1e30 moves every weight by ~1e30 on the first update: the next losses overflow to inf/NaN
+    proc = run_script(script_name, tiny_args + ["--learning-rate", "1e30"], tmp_path)
+    assert_clean_failure(proc, "diverged")
+    run_dir = find_run_dir(tmp_path)
+    header, rows = read_csv(run_dir / "evaluations.csv")
+    assert header[:3] == ["global_step", "return_mean", "return_std"]
+    freq = arg_value(tiny_args, "--eval-frequency")
+    assert rows, "the evaluation before the divergence was lost"
+    assert [int(r[0]) for r in rows] == [freq * (k + 1) for k in range(len(rows))]
+    assert all(len(r) == len(header) for r in rows)
+    assert math.isfinite(float(rows[0][1]))  # evaluated before learning started
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_logs(script_name, tiny_args, popen_script, find_run_dir, tmp_path):
+    args = list(tiny_args)
+    args[args.index("--total-timesteps") + 1] = "100000"
+    freq = arg_value(args, "--eval-frequency")
+    learning_starts = arg_value(args, "--learning-starts")
+    proc = popen_script(script_name, args, tmp_path)
+    try:
+        # wait for an evaluation after the first logged update (at learning_starts), then interrupt
+        deadline, rows = time.monotonic() + 120, []
+        while time.monotonic() < deadline and proc.poll() is None:
+            csvs = list(tmp_path.glob("runs/*/evaluations.csv"))
+            if csvs:
+                _, rows = read_csv(csvs[0])
+                if rows and int(rows[-1][0]) > learning_starts:
+                    break
+            time.sleep(0.1)
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        assert rows, "no evaluation row within 120 s"
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode != 0
+    assert "interrupted" in stderr, stderr
+    assert "Traceback" not in stdout + stderr, stderr
+    run_dir = find_run_dir(tmp_path)
+    header, rows = read_csv(run_dir / "evaluations.csv")
+    assert header[:3] == ["global_step", "return_mean", "return_std"]
+    assert len(rows) >= 2
+    assert [int(r[0]) for r in rows] == [freq * (k + 1) for k in range(len(rows))]
+    assert all(len(r) == len(header) and math.isfinite(float(r[1])) for r in rows)
+    # the events file was flushed on the way out: it reads back, holds the updates' scalars, and the
+    # evaluations in the CSV (the signal may land between an evaluation's CSV row and its scalar: one may lack)
+    logged = scalars(run_dir)
+    for tag in AEQ_SCALARS:
+        assert logged.get(tag), tag
+    tb_steps = [s for s, _ in logged["eval/return_mean"]]
+    csv_steps = [int(r[0]) for r in rows]
+    assert len(tb_steps) >= len(csv_steps) - 1 and tb_steps == csv_steps[: len(tb_steps)]

@@ -1,0 +1,287 @@
+"""CriticEnsemble (shared by every script) and AEQ-TD3's updates (TD3 only, further down)."""
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+OBS_DIM, ACT_DIM, N = 5, 2, 4
+
+
+def inputs(batch=16, seed=0, obs_dim=OBS_DIM, act_dim=ACT_DIM):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, obs_dim, generator=g), torch.rand(batch, act_dim, generator=g) * 2 - 1
+
+
+def reference_critics(ens):
+    """One nn.Linear stack per critic, holding copies of the ensemble's weights (stored as [N, in, out])."""
+    refs = []
+    for i in range(len(ens.weights[0])):
+        layers = []
+        for w, b in zip(ens.weights, ens.biases):
+            lin = nn.Linear(w.shape[1], w.shape[2])
+            with torch.no_grad():
+                lin.weight.copy_(w[i].T)
+                lin.bias.copy_(b[i].reshape(-1))
+            layers += [lin, nn.ReLU()]
+        refs.append(nn.Sequential(*layers[:-1]))
+    return refs
+
+
+# ------------------------------------------------------------------------------------ shared: CriticEnsemble
+
+def test_output_shape_and_matches_per_critic_reference(algo):
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM)
+    obs, act = inputs()
+    out = ens(obs, act)
+    assert out.shape == (16, N)
+    x = torch.cat([obs, act], dim=-1)
+    for i, ref in enumerate(reference_critics(ens)):
+        torch.testing.assert_close(out[:, i], ref(x).squeeze(-1), rtol=1e-5, atol=1e-5)
+
+
+def test_critics_are_independent_at_init(algo):
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM)
+    out = ens(*inputs()).detach()
+    params = list(ens.parameters())
+    assert params and all(p.shape[0] == N for p in params)
+    for i in range(N):
+        for j in range(i + 1, N):
+            assert not torch.allclose(out[:, i], out[:, j])
+            for p in params:
+                assert not torch.equal(p[i], p[j])
+
+
+def test_init_range_matches_nn_linear(algo):
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM).requires_grad_(False)
+    for w, b in zip(ens.weights, ens.biases):
+        bound = 1 / math.sqrt(w.shape[1])  # nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias
+        for i in range(N):
+            assert w[i].abs().max() <= bound and b[i].abs().max() <= bound
+            # the full range is used (not a narrower init), and it is centred
+            assert w[i].abs().max() > 0.9 * bound
+            assert abs(float(w[i].mean())) < 0.1 * bound
+    # the same distribution as nn.Linear: compare the spread of the hidden layer with a fresh nn.Linear's
+    hidden = ens.weights[1]
+    lin = nn.Linear(hidden.shape[1], hidden.shape[2])
+    assert float(hidden.std()) == pytest.approx(float(lin.weight.detach().std()), rel=0.05)
+
+
+def test_critic_i_loss_has_no_gradient_on_other_critics(algo):
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM)
+    obs, act = inputs()
+    i = 2
+    ens(obs, act)[:, i].pow(2).mean().backward()
+    for p in ens.parameters():
+        for j in range(N):
+            if j == i:
+                assert p.grad[j].abs().sum() > 0
+            else:
+                assert torch.count_nonzero(p.grad[j]) == 0
+
+
+# ------------------------------------------------------------------------------------ TD3 only: AEQTD3
+
+LOW, HIGH = np.array([-2.0, 0.0], dtype=np.float32), np.array([2.0, 1.0], dtype=np.float32)
+
+
+def make_agent(td3, **overrides):
+    kw = dict(num_q=N, learning_rate=1e-3, gamma=0.9, tau=0.25, policy_noise=0.0, beta_b=0.3, beta_s=0.6)
+    kw.update(overrides)
+    torch.manual_seed(0)
+    return td3.AEQTD3(td3.Args(**kw), OBS_DIM, ACT_DIM, LOW, HIGH, "cpu")
+
+
+def make_batch(td3, batch=32, seed=0, dones=None):
+    g = torch.Generator().manual_seed(seed)
+    obs, next_obs = torch.randn(batch, OBS_DIM, generator=g), torch.randn(batch, OBS_DIM, generator=g)
+    low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
+    actions = low + (high - low) * torch.rand(batch, ACT_DIM, generator=g)
+    rewards = torch.randn(batch, generator=g)
+    if dones is None:
+        dones = (torch.rand(batch, generator=g) < 0.3).float()
+    familiarity = torch.rand(batch, generator=g)
+    return td3.Batch(obs, actions, rewards, next_obs, dones, familiarity, torch.arange(batch))
+
+
+def perturb(module, seed=1, scale=0.1):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+
+
+def capture_step_grads(optimizer, params):
+    """Wraps optimizer.step to record the gradients it is about to apply."""
+    grads, step = [], optimizer.step
+
+    def wrapped(*a, **k):
+        grads.append([None if p.grad is None else p.grad.detach().clone() for p in params])
+        return step(*a, **k)
+
+    optimizer.step = wrapped
+    return grads
+
+
+def hand_y(agent, data, mode):
+    """rewards + gamma (1 - done) * target over the target nets, without smoothing noise (policy_noise = 0)."""
+    args = agent.args
+    with torch.no_grad():
+        low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
+        next_actions = torch.max(torch.min(agent.actor_target(data.next_obs), high), low)
+        q = agent.qf_target(data.next_obs, next_actions).double().numpy()
+    mean, std = q.mean(axis=1), q.std(axis=1, ddof=1)
+    f = data.familiarity.double().numpy()
+    value = {"mean": mean, "min": q.min(axis=1), "nf": mean - args.beta_b * std,
+             "aeq": mean - (args.beta_b + args.beta_s * f) * std}[mode]
+    return torch.as_tensor(data.rewards.double().numpy() + args.gamma * (1 - data.dones.double().numpy()) * value)
+
+
+def hand_critic_grads(agent_qf, data, y):
+    qf = copy.deepcopy(agent_qf)
+    qf.zero_grad(set_to_none=True)
+    q = qf(data.obs, data.actions).double()
+    ((q - y[:, None]) ** 2).mean(dim=0).sum().backward()  # each critic's MSE against the same y
+    return [p.grad.detach().clone() for p in qf.parameters()]
+
+
+def assert_proportional(actual, expected):
+    """actual == c * expected for one c > 0 over all tensors (a sum or a mean over critics both pass)."""
+    a = torch.cat([t.reshape(-1).double() for t in actual])
+    e = torch.cat([t.reshape(-1).double() for t in expected])
+    c = float(a @ e / (e @ e))
+    assert c > 0
+    torch.testing.assert_close(a, c * e, rtol=1e-4, atol=1e-6 * float(a.abs().max()))
+
+
+@pytest.mark.parametrize("mode", ["mean", "min", "nf", "aeq"])
+def test_update_critics_regresses_all_critics_to_the_same_y(td3, mode):
+    agent = make_agent(td3, q_target=mode)
+    perturb(agent.qf)  # online critics differ from their targets
+    perturb(agent.actor_target, seed=2)
+    data = make_batch(td3)
+    y = hand_y(agent, data, mode)
+    before = [p.detach().clone() for p in agent.qf.parameters()]
+    expected = hand_critic_grads(agent.qf, data, y)
+    grads = capture_step_grads(agent.q_optimizer, list(agent.qf.parameters()))
+    agent.update_critics(data)
+    assert len(grads) == 1
+    assert_proportional(grads[0], expected)
+    # and the step was taken
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.qf.parameters()))
+
+
+def test_done_rows_do_not_bootstrap(td3):
+    agent = make_agent(td3, q_target="aeq")
+    data = make_batch(td3, dones=torch.ones(32))
+    y = data.rewards.double()
+    expected = hand_critic_grads(agent.qf, data, y)
+    grads = capture_step_grads(agent.q_optimizer, list(agent.qf.parameters()))
+    snapshot = copy.deepcopy(agent.qf.state_dict())
+    agent.update_critics(data)
+    # the same update with wildly different target nets: terminal rows ignore them
+    agent.qf.load_state_dict(snapshot)
+    agent.q_optimizer = torch.optim.Adam(agent.qf.parameters(), lr=agent.args.learning_rate)
+    perturb(agent.qf_target, seed=5, scale=10.0)
+    perturb(agent.actor_target, seed=6, scale=10.0)
+    grads2 = capture_step_grads(agent.q_optimizer, list(agent.qf.parameters()))
+    agent.update_critics(data)
+    assert_proportional(grads[0], expected)
+    for g1, g2 in zip(grads[0], grads2[0]):
+        torch.testing.assert_close(g1, g2)
+
+
+def test_target_policy_smoothing_is_clipped_and_scaled(td3):
+    noise_clip = 0.2
+    agent = make_agent(td3, q_target="mean", policy_noise=0.5, noise_clip=noise_clip)
+    data = make_batch(td3, batch=512)
+    seen, forward = [], agent.qf_target.forward
+
+    def recording_forward(obs, actions):
+        seen.append(actions.detach().clone())
+        return forward(obs, actions)
+
+    agent.qf_target.forward = recording_forward
+    agent.update_critics(data)
+    assert len(seen) == 1
+    next_actions = seen[0]
+    low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
+    with torch.no_grad():
+        pi = agent.actor_target(data.next_obs)
+    scale = (high - low) / 2
+    dev = next_actions - pi
+    assert torch.all(next_actions >= low) and torch.all(next_actions <= high)
+    # the noise is clipped to noise_clip, in units of the action scale
+    assert torch.all(dev.abs() <= noise_clip * scale + 1e-6)
+    # noise is present in every dimension, and with policy_noise 0.5 > noise_clip the clip is reached
+    unclamped = (next_actions > low + 1e-6) & (next_actions < high - 1e-6)
+    for d in range(ACT_DIM):
+        rel = dev[unclamped[:, d], d].abs() / scale[d]
+        assert (rel > 1e-4).float().mean() > 0.95
+        assert float(rel.max()) == pytest.approx(noise_clip, rel=1e-4)
+        assert float((rel > noise_clip - 1e-5).float().mean()) > 0.5
+
+
+def test_update_targets_is_tau_lerp_of_all_parameters(td3):
+    agent = make_agent(td3, tau=0.25)
+    perturb(agent.qf, seed=3)
+    perturb(agent.actor, seed=4)
+    pairs = [(agent.qf, agent.qf_target), (agent.actor, agent.actor_target)]
+    old = [([p.detach().clone() for p in net.parameters()], [p.detach().clone() for p in tgt.parameters()])
+           for net, tgt in pairs]
+    assert any(not torch.equal(a, b) for a, b in zip(*old[0]))
+    agent.update_targets()
+    for (net, tgt), (online0, target0) in zip(pairs, old):
+        for p, t, p0, t0 in zip(net.parameters(), tgt.parameters(), online0, target0):
+            torch.testing.assert_close(t.detach(), 0.75 * t0 + 0.25 * p0)
+            assert torch.equal(p.detach(), p0)  # online nets untouched
+    for b_net, b_tgt in zip(agent.actor.buffers(), agent.actor_target.buffers()):
+        assert torch.equal(b_net, b_tgt)  # action scale and bias stay the same
+
+
+def test_actor_loss_is_mean_over_all_critics(td3):
+    agent = make_agent(td3)
+    perturb(agent.qf, seed=7, scale=0.3)  # critics disagree, so critic 0 alone or a min would differ
+    data = make_batch(td3)
+    actor_ref = copy.deepcopy(agent.actor)
+    qf_ref = copy.deepcopy(agent.qf)
+    q = qf_ref(data.obs, actor_ref(data.obs))  # [B, N]
+    expected_loss = -(q.sum(dim=1) / N).mean()  # Eq. 14: the mean of all N critics, averaged over the batch
+    expected_loss.backward()
+    critic_params = [p.detach().clone() for p in agent.qf.parameters()]
+    agent.q_optimizer.zero_grad(set_to_none=True)
+    grads = capture_step_grads(agent.actor_optimizer, list(agent.actor.parameters()))
+    loss = agent.update_actor(data)
+    assert float(loss) == pytest.approx(expected_loss.item(), rel=1e-5)
+    for g, p in zip(grads[0], actor_ref.parameters()):
+        torch.testing.assert_close(g, p.grad, rtol=1e-4, atol=1e-7)
+    # the critics are neither changed nor given gradients, and stay trainable for the next critic update
+    for p, p0 in zip(agent.qf.parameters(), critic_params):
+        assert torch.equal(p.detach(), p0)
+        assert p.grad is None
+        assert p.requires_grad
+    before = [p.detach().clone() for p in agent.qf.parameters()]
+    agent.update_critics(data)
+    assert all(not torch.equal(b, p) for b, p in zip(before, agent.qf.parameters()))
+
+
+def test_one_adam_step_on_critic_i_leaves_other_critics_unchanged(td3):
+    agent = make_agent(td3)
+    obs, act = inputs(32, seed=3)
+    before = [p.detach().clone() for p in agent.qf.parameters()]
+    i = 1
+    agent.q_optimizer.zero_grad(set_to_none=True)
+    agent.qf(obs, act)[:, i].pow(2).mean().backward()
+    agent.q_optimizer.step()
+    for p, p0 in zip(agent.qf.parameters(), before):
+        for j in range(N):
+            if j == i:
+                assert not torch.equal(p[j], p0[j])
+            else:
+                assert torch.equal(p[j].detach(), p0[j])
