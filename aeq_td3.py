@@ -196,11 +196,10 @@ class ReplayBuffer:
 
     def __init__(self, capacity, obs_dim, act_dim, device="cpu"):
         self.capacity, self.device = capacity, torch.device(device)
-        self.obs = torch.zeros(capacity, obs_dim, device=self.device)
-        self.actions = torch.zeros(capacity, act_dim, device=self.device)
-        self.rewards = torch.zeros(capacity, device=self.device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=self.device)
-        self.dones = torch.zeros(capacity, device=self.device)
+        # one row per transition, so sample() gathers a drawn transition in one contiguous read
+        self.fields = [obs_dim, act_dim, 1, obs_dim, 1]
+        self.storage = torch.zeros(capacity, sum(self.fields), device=self.device)
+        self.obs, self.actions, self.rewards, self.next_obs, self.dones = self.storage.split(self.fields, dim=1)
         self.counts = torch.zeros(capacity, dtype=torch.int64, device=self.device)
         self.max_count = torch.zeros((), dtype=torch.int64, device=self.device)
         self.ptr, self.size = 0, 0
@@ -227,8 +226,8 @@ class ReplayBuffer:
         # only the drawn rows changed, so the historical maximum is updated in O(batch)
         self.max_count = torch.maximum(self.max_count, count.max())
         familiarity = (count - 1).float() / self.max_count  # Eq. 10, after the increment: 0 on the first draw
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx],
-                     self.dones[idx], familiarity, idx)
+        obs, actions, rewards, next_obs, dones = self.storage[idx].split(self.fields, dim=1)
+        return Batch(obs, actions, rewards.squeeze(1), next_obs, dones.squeeze(1), familiarity, idx)
 
 
 def ensemble_target(next_q, familiarity, mode, beta_b, beta_s, num_min=2):
@@ -270,8 +269,8 @@ class AEQTD3:
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.qf_target.load_state_dict(self.qf.state_dict())
         # Adam is elementwise, so one optimizer over the stacked parameters equals one Adam per critic
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.learning_rate)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate)
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.learning_rate, fused=True)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate, fused=True)
         self.action_low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
         self.action_high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
 

@@ -1,0 +1,361 @@
+"""Learning-phase speed of aeq_td3.AEQTD3 (stacked critic ensemble) against a per-critic loop baseline.
+
+    python benchmarks/speed.py                      # defaults: a few minutes on 2 CPU cores
+    python benchmarks/speed.py --steps 5 --rounds 1 # smoke run
+
+Timings on a shared machine are noisy, so the variants run in interleaved rounds (A B C D, D C B A, ...)
+and the table reports each variant's median and the ratio of medians, which is what should be compared.
+"""
+import argparse
+import copy
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
+import aeq_td3  # noqa: E402
+from aeq_td3 import Actor, Args, Batch, ReplayBuffer, ensemble_target, make_env, step_env  # noqa: E402
+
+ENV_ID = "HalfCheetah-v5"
+SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
+STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
+             "aeq/familiarity", "aeq/penalty")
+
+
+class LoopCritic(nn.Module):
+    """One 256-256 Q-network, Q(s, a) -> [B]."""
+
+    def __init__(self, obs_dim, act_dim, hidden=256):
+        super().__init__()
+        self.l1 = nn.Linear(obs_dim + act_dim, hidden)
+        self.l2 = nn.Linear(hidden, hidden)
+        self.l3 = nn.Linear(hidden, 1)
+
+    def forward(self, obs, actions):
+        x = F.relu(self.l1(torch.cat([obs, actions], dim=-1)))
+        return self.l3(F.relu(self.l2(x))).squeeze(-1)
+
+
+class LoopAEQTD3:
+    """The baseline: AEQTD3's update with the structure of the authors' code (gxywy/AEQ, AEQ-TD3/TD3.py).
+
+    A list of N separate critic modules, N target copies and N Adam optimizers; Python loops over the
+    critics for the target, the Q predictions and the actor's mean-of-N loss, and a per-parameter loop for
+    the soft target update. The mathematics (and the order of random draws) is that of aeq_td3.AEQTD3, so
+    both do the same work and a timing ratio compares only the critic structure.
+    """
+
+    def __init__(self, args: Args, obs_dim, act_dim, action_low, action_high, device):
+        self.args = args
+        self.actor = Actor(obs_dim, act_dim, action_low, action_high).to(device)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critics = [LoopCritic(obs_dim, act_dim).to(device) for _ in range(args.num_q)]
+        self.critic_targets = [copy.deepcopy(c) for c in self.critics]
+        self.critic_optimizers = [torch.optim.Adam(c.parameters(), lr=args.learning_rate) for c in self.critics]
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate)
+        self.action_low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
+        self.action_high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
+
+    def update_critics(self, data: Batch):
+        args = self.args
+        with torch.no_grad():
+            noise = (torch.randn_like(data.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+            next_actions = self.actor_target(data.next_obs) + noise * self.actor_target.action_scale
+            next_actions = next_actions.clamp(self.action_low, self.action_high)
+            next_q = torch.stack([t(data.next_obs, next_actions) for t in self.critic_targets], dim=1)  # [B, N]
+            target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
+                                           args.num_min)
+            next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * target_value
+        q_list = [c(data.obs, data.actions) for c in self.critics]
+        qf_loss = sum(F.mse_loss(q, next_q_value) for q in q_list)  # each critic's own MSE, summed
+        for opt in self.critic_optimizers:
+            opt.zero_grad(set_to_none=True)
+        qf_loss.backward()
+        for opt in self.critic_optimizers:
+            opt.step()
+        q_values = torch.stack(q_list, dim=1).detach()
+        ensemble_mean = next_q.mean(dim=1)
+        return {
+            "losses/qf_loss": qf_loss.detach(),
+            "losses/qf_values": q_values.mean(),
+            "aeq/ensemble_mean_q": ensemble_mean.mean(),
+            "aeq/uncertainty": next_q.std(dim=1).mean() if args.num_q > 1 else next_q.new_zeros(()),
+            "aeq/familiarity": data.familiarity.mean(),
+            "aeq/penalty": (ensemble_mean - target_value).mean(),
+        }
+
+    def update_actor(self, data: Batch):
+        # frozen like AEQTD3's critics, so both skip the critic weight gradients and do equal work
+        for c in self.critics:
+            c.requires_grad_(False)
+        actions = self.actor(data.obs)
+        actor_loss = -sum(c(data.obs, actions).mean() for c in self.critics) / len(self.critics)
+        for c in self.critics:
+            c.requires_grad_(True)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        return actor_loss.detach()
+
+    @torch.no_grad()
+    def update_targets(self):
+        tau = self.args.tau
+        for net, target in [*zip(self.critics, self.critic_targets), (self.actor, self.actor_target)]:
+            for p, tp in zip(net.parameters(), target.parameters()):
+                tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
+
+
+@torch.no_grad()
+def copy_loop_to_ensemble(loop: LoopAEQTD3, ens: aeq_td3.AEQTD3):
+    """Gives `ens` the loop agent's actor, critics and targets (nn.Linear's [out, in] -> the ensemble's [in, out])."""
+    ens.actor.load_state_dict(loop.actor.state_dict())
+    ens.actor_target.load_state_dict(loop.actor_target.state_dict())
+    for critics, ensemble in ((loop.critics, ens.qf), (loop.critic_targets, ens.qf_target)):
+        for k, name in enumerate(("l1", "l2", "l3")):
+            layers = [getattr(c, name) for c in critics]
+            ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
+            ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
+
+
+def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, device="cpu", atol=1e-5,
+                    batch_size=256):
+    """One update_critics, update_actor and update_targets on both implementations from the same weights,
+    batch and RNG state. Returns the largest absolute differences; raises AssertionError beyond `atol`."""
+    args = Args(num_q=num_q, q_target=q_target)
+    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
+    torch.manual_seed(seed)
+    loop = LoopAEQTD3(args, obs_dim, act_dim, low, high, device)
+    ens = aeq_td3.AEQTD3(args, obs_dim, act_dim, low, high, device)
+    copy_loop_to_ensemble(loop, ens)
+    rb = ReplayBuffer(4 * batch_size, obs_dim, act_dim, device)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(rb.capacity):
+        rb.add(torch.randn(obs_dim, generator=g), torch.rand(act_dim, generator=g) * 2 - 1,
+               torch.randn((), generator=g), torch.randn(obs_dim, generator=g), bool(torch.rand((), generator=g) < 0.1))
+    for _ in range(3):  # non-zero familiarity
+        rb.sample(batch_size)
+    data = rb.sample(batch_size)
+
+    diffs = {}
+    outs = {}
+    for name, agent in (("loop", loop), ("ensemble", ens)):
+        torch.manual_seed(seed + 1)  # same target-policy noise
+        stats = agent.update_critics(data)
+        actor_loss = agent.update_actor(data)
+        agent.update_targets()
+        outs[name] = {**{k: stats[k].item() for k in STAT_KEYS}, "actor_loss": actor_loss.item()}
+    for k in outs["loop"]:
+        diffs[k] = abs(outs["loop"][k] - outs["ensemble"][k])
+    check = copy.deepcopy(ens)  # the loop agent's updated weights, stacked, against the ensemble's own
+    copy_loop_to_ensemble(loop, check)
+    pairs = [("actor", ens.actor, check.actor), ("actor_target", ens.actor_target, check.actor_target),
+             ("critics", ens.qf, check.qf), ("critic_targets", ens.qf_target, check.qf_target)]
+    for name, a, b in pairs:
+        diffs[name] = max((pa - pb).abs().max().item() for pa, pb in zip(a.parameters(), b.parameters()))
+    # the losses are sums over N critics of values of order 1..10, so compare them relative to their size
+    scale = {k: max(1.0, abs(outs["loop"][k])) for k in outs["loop"]}
+    bad = {k: d for k, d in diffs.items() if d > atol * scale.get(k, 1.0)}
+    if bad:
+        raise AssertionError(f"LoopAEQTD3 and AEQTD3 disagree (N={num_q}, {q_target}): {bad}")
+    return diffs
+
+
+class Runner:
+    """One variant's env, replay buffer, agent and current observation, persisting across rounds."""
+
+    def __init__(self, impl, num_q, device, seed, prefill, buffer_size, compile_mode=None):
+        self.name = impl + (f"+compile({compile_mode})" if compile_mode else "")
+        self.impl, self.num_q = impl, num_q
+        self.args = Args(num_q=num_q, seed=seed, buffer_size=buffer_size)
+        torch.manual_seed(seed)
+        self.env = make_env(ENV_ID, seed)()
+        obs_dim = int(np.prod(self.env.observation_space.shape))
+        act_dim = int(np.prod(self.env.action_space.shape))
+        cls = aeq_td3.AEQTD3 if impl == "ensemble" else LoopAEQTD3
+        low, high = self.env.action_space.low, self.env.action_space.high
+        self.agent = cls(self.args, obs_dim, act_dim, low, high, device)
+        if compile_mode:
+            self.agent.update_critics = torch.compile(self.agent.update_critics, mode=compile_mode)
+            self.agent.update_actor = torch.compile(self.agent.update_actor, mode=compile_mode)
+            self.agent.update_targets = torch.compile(self.agent.update_targets, mode=compile_mode)
+        self.rb = ReplayBuffer(buffer_size, obs_dim, act_dim, device)
+        self.device = device
+        self.obs, _ = self.env.reset(seed=seed)
+        for _ in range(prefill):  # uniformly random actions, as before learning_starts
+            self.obs, _ = step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+        self.step = 0
+
+    def run(self, steps):
+        """`steps` learning-phase steps of aeq_td3.train (act, env step, sample, updates), minus logging.
+        Returns steps per second."""
+        agent, args, device = self.agent, self.args, self.device
+        start = time.perf_counter()
+        for _ in range(steps):
+            with torch.no_grad():
+                action = agent.actor(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])[0]
+                action += torch.randn_like(action) * agent.actor.action_scale * args.exploration_noise
+                action = action.clamp(agent.action_low, agent.action_high).cpu().numpy()
+            self.obs, _ = step_env(self.env, self.obs, action, self.rb)
+            data = self.rb.sample(args.batch_size)
+            agent.update_critics(data)
+            if self.step % args.policy_frequency == 0:
+                agent.update_actor(data)
+                agent.update_targets()
+            self.step += 1
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        return steps / (time.perf_counter() - start)
+
+
+def interleaved(funcs, rounds, warmup, progress=False):
+    """Calls each of `funcs` once per round, reversing the order every other round; returns their results
+    (after `warmup` uncounted rounds) as lists."""
+    results = [[] for _ in funcs]
+    order = list(range(len(funcs)))
+    for r in range(warmup + rounds):
+        for i in order if r % 2 == 0 else order[::-1]:
+            value = funcs[i]()
+            if r >= warmup:
+                results[i].append(value)
+        if progress:
+            print(f"  round {r + 1}/{warmup + rounds}{' (warm-up)' if r < warmup else ''}: "
+                  + ", ".join(f"{v[-1]:.1f}" if v else "-" for v in results), file=sys.stderr, flush=True)
+    return results
+
+
+def sample_full_max(rb: ReplayBuffer, batch_size):
+    """For comparison: rb.sample plus the max over all stored counts that the authors' code takes each call."""
+    batch = rb.sample(batch_size)
+    rb.max_count = torch.maximum(rb.max_count, rb.counts[: rb.size].max())  # O(size)
+    return batch
+
+
+def filled_buffer(capacity, size, obs_dim, act_dim, device, seed):
+    rb = ReplayBuffer(capacity, obs_dim, act_dim, device)
+    # benchmark setup only: write random transitions straight into the storage and set size/ptr, instead of
+    # `size` calls to add(); sample() reads nothing else
+    g = torch.Generator().manual_seed(seed)
+    rb.storage[:size] = torch.randn(size, rb.storage.shape[1], generator=g).to(device)
+    rb.dones[:size] = (torch.rand(size, 1, generator=g) < 0.01).float().to(device)
+    rb.size, rb.ptr = size, size % capacity
+    return rb
+
+
+def time_calls(fn, calls, sync):
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    sync()
+    return (time.perf_counter() - start) / calls * 1e6  # microseconds per call
+
+
+def bench_sample(args, device):
+    """Median microseconds per call of rb.sample(256) (and optionally the O(size) variant) on capacity-1e6
+    buffers (HalfCheetah's shapes) holding SAMPLE_SIZES transitions, all timed in interleaved rounds."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    buffers = [filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)]
+    methods = [("ReplayBuffer.sample(256)", ReplayBuffer.sample)]
+    if args.sample_full_max:
+        methods.append(("sample with max over all stored counts, O(size)", sample_full_max))
+    funcs = [lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, sync)
+             for _, fn in methods for rb in buffers]
+    res = [statistics.median(r) for r in interleaved(funcs, args.sample_rounds, warmup=1)]
+    k = len(buffers)
+    return [{"method": name, "us": dict(zip(SAMPLE_SIZES, res[i * k:(i + 1) * k]))} for i, (name, _) in enumerate(methods)]
+
+
+def machine():
+    return (f"{platform.system()} {platform.machine()} {platform.processor() or ''}".strip()
+            + f", {os.cpu_count()} CPU cores, torch {torch.__version__}, {torch.get_num_threads()} torch threads")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=100, help="learning-phase steps per variant per round")
+    p.add_argument("--rounds", type=int, default=5, help="timed rounds (after one warm-up round)")
+    p.add_argument("--num-q", type=int, nargs="+", default=[2, 10], help="ensemble sizes N")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--prefill", type=int, default=5000, help="random transitions stored before timing")
+    p.add_argument("--buffer-size", type=int, default=1_000_000)
+    p.add_argument("--sample-calls", type=int, default=500, help="rb.sample(256) calls per round")
+    p.add_argument("--sample-rounds", type=int, default=7)
+    p.add_argument("--no-sample-full-max", dest="sample_full_max", action="store_false",
+                   help="skip the O(size) max-count comparison row")
+    p.add_argument("--compile", nargs="?", const="default", default=None, metavar="MODE",
+                   help="also time the ensemble with its update functions under torch.compile(mode=MODE)")
+    # on a 2-core machine shared with other jobs, torch's 2 OpenMP threads stall at every op's barrier
+    # whenever the other core is busy and the timings swing by 3x: use --threads 1 there
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch.set_num_threads; 0 (default): torch's own choice, as in training; 1 on a busy machine")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    print(f"machine: {machine()}, device {device}")
+    for n in args.num_q:  # the ratio must compare equal work: raises if the two disagree
+        compare_updates(num_q=n, q_target="aeq" if n > 1 else "mean", device=device)
+    print(f"check: LoopAEQTD3 and AEQTD3 agree (targets, losses, weights after one update) for N in {args.num_q}")
+
+    impls = ["ensemble", "loop"] + (["compile"] if args.compile else [])
+    runners = []
+    for n in args.num_q:
+        for impl in impls:
+            if impl == "compile":
+                runners.append(Runner("ensemble", n, device, args.seed, args.prefill, args.buffer_size, args.compile))
+            else:
+                runners.append(Runner(impl, n, device, args.seed, args.prefill, args.buffer_size))
+    t0 = time.perf_counter()
+    print("steps/s per round, in the order " + ", ".join(f"{r.name} N={r.num_q}" for r in runners), file=sys.stderr)
+    sps = interleaved([lambda r=r: r.run(args.steps) for r in runners], args.rounds, warmup=1, progress=True)
+    elapsed = time.perf_counter() - t0
+
+    print(f"\nLearning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
+          f"target update every 2nd step), median of {args.rounds} interleaved rounds of {args.steps} steps "
+          f"after {args.prefill} random prefill steps ({elapsed:.0f} s):\n")
+    head = "| N | ensemble SPS | loop SPS | ensemble / loop |" + (" compiled SPS | compiled / ensemble |" if args.compile else "")
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
+               "sps": [], "sample": []}
+    for j, n in enumerate(args.num_q):
+        block = sps[j * len(impls):(j + 1) * len(impls)]
+        med = [statistics.median(b) for b in block]
+        row = {"num_q": n, "ensemble_sps": med[0], "loop_sps": med[1], "ratio": med[0] / med[1],
+               "ensemble_all": block[0], "loop_all": block[1]}
+        line = f"| {n} | {med[0]:.0f} | {med[1]:.0f} | {med[0] / med[1]:.2f}x |"
+        if args.compile:
+            row.update(compiled_sps=med[2], compiled_ratio=med[2] / med[0], compiled_all=block[2])
+            line += f" {med[2]:.0f} | {med[2] / med[0]:.2f}x |"
+        print(line)
+        results["sps"].append(row)
+
+    if args.sample_rounds > 0:
+        rows = bench_sample(args, device)
+        print(f"\nrb.sample(256) on a capacity-1e6 buffer holding 1e6, 1e5 or 1e4 transitions, median microseconds "
+              f"per call of {args.sample_rounds} interleaved rounds of {args.sample_calls} calls:\n")
+        print("| sample | 1e6 stored (us) | 1e5 stored (us) | 1e4 stored (us) | 1e6 / 1e4 |")
+        print("|---|---|---|---|---|")
+        for row in rows:
+            us = row["us"]
+            row["ratio"] = us[SAMPLE_SIZES[0]] / us[SAMPLE_SIZES[-1]]
+            print(f"| {row['method']} | " + " | ".join(f"{us[n]:.1f}" for n in SAMPLE_SIZES) + f" | {row['ratio']:.2f}x |")
+        results["sample"] = rows
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+if __name__ == "__main__":
+    main()

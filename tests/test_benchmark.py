@@ -1,0 +1,70 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import aeq_td3
+from benchmarks.speed import LoopAEQTD3, compare_updates, copy_loop_to_ensemble
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # these small updates are quickest on one thread, especially on a busy 2-core machine
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("num_q,q_target", [(2, "aeq"), (10, "aeq"), (3, "nf"), (4, "min")])
+def test_loop_matches_ensemble(num_q, q_target):
+    # targets, losses, and every parameter after one update_critics / update_actor / update_targets
+    diffs = compare_updates(num_q=num_q, q_target=q_target, batch_size=64)
+    assert max(diffs.values()) < 1e-5
+    assert {"losses/qf_loss", "actor_loss", "critics", "critic_targets", "actor", "actor_target"} <= diffs.keys()
+
+
+def test_same_interface():
+    args = aeq_td3.Args(num_q=3)
+    low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
+    loop = LoopAEQTD3(args, 4, 2, low, high, "cpu")
+    ens = aeq_td3.AEQTD3(args, 4, 2, low, high, "cpu")
+    rb = aeq_td3.ReplayBuffer(64, 4, 2)
+    for _ in range(64):
+        rb.add(np.random.randn(4), np.random.uniform(-1, 1, 2), 1.0, np.random.randn(4), False)
+    data = rb.sample(16)
+    assert loop.update_critics(data).keys() == ens.update_critics(data).keys()
+    assert loop.update_actor(data).shape == ens.update_actor(data).shape == ()
+
+
+def test_check_detects_a_difference():
+    # the comparison is not vacuous: with different critic weights the Q values (and losses) differ
+    args = aeq_td3.Args(num_q=2)
+    low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
+    loop = LoopAEQTD3(args, 4, 2, low, high, "cpu")
+    ens = aeq_td3.AEQTD3(args, 4, 2, low, high, "cpu")
+    obs, act = torch.randn(8, 4), torch.rand(8, 2) * 2 - 1
+    assert not torch.allclose(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
+    copy_loop_to_ensemble(loop, ens)
+    torch.testing.assert_close(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
+
+
+def test_speed_smoke(tmp_path):
+    out = tmp_path / "speed.json"
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
+           "--prefill", "300", "--buffer-size", "1000", "--sample-calls", "5", "--sample-rounds", "1",
+           "--threads", "1", "--device", "cpu", "--json", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| N | ensemble SPS | loop SPS | ensemble / loop |" in res.stdout
+    assert "| 2 |" in res.stdout and "| 10 |" in res.stdout
+    assert "ReplayBuffer.sample(256)" in res.stdout
+    data = json.loads(out.read_text())
+    assert [row["num_q"] for row in data["sps"]] == [2, 10]
+    assert all(row["ensemble_sps"] > 0 and row["loop_sps"] > 0 for row in data["sps"])
