@@ -209,11 +209,8 @@ class ReplayBuffer:
 
     def add(self, obs, action, reward, next_obs, terminated):
         i = self.ptr
-        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
-        self.actions[i] = torch.as_tensor(action, dtype=torch.float32)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
-        self.dones[i] = float(terminated)
+        row = np.concatenate([np.ravel(obs), np.ravel(action), [reward], np.ravel(next_obs), [float(terminated)]])
+        self.storage[i] = torch.as_tensor(row, dtype=torch.float32)  # one host-to-device copy
         self.counts[i] = 0  # a new transition has never been replayed
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
@@ -271,6 +268,8 @@ class AEQTD3:
         # Adam is elementwise, so one optimizer over the stacked parameters equals one Adam per critic
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.learning_rate, fused=True)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate, fused=True)
+        self.online_params = [*self.qf.parameters(), *self.actor.parameters()]
+        self.target_params = [*self.qf_target.parameters(), *self.actor_target.parameters()]
         self.action_low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
         self.action_high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
 
@@ -315,9 +314,8 @@ class AEQTD3:
 
     @torch.no_grad()
     def update_targets(self):
-        for net, target in ((self.qf, self.qf_target), (self.actor, self.actor_target)):
-            # one fused lerp over all tensors: target <- tau * online + (1 - tau) * target
-            torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), self.args.tau)
+        # one fused lerp over all critic and actor tensors: target <- tau * online + (1 - tau) * target
+        torch._foreach_lerp_(self.target_params, self.online_params, self.args.tau)
 
 
 def step_env(env, obs, action, rb):
