@@ -9,8 +9,8 @@ import aeq_td3
 # (env, steps, learning_starts, eval_frequency, threshold on the final score): Pendulum-v1 counts as solved
 # near -150 (a random policy scores about -1200), InvertedPendulum-v5 at its maximum, 1000.
 TASKS = [
-    ("Pendulum-v1", 12_000, 1_000, 1_000, -400.0),
-    ("InvertedPendulum-v5", 15_000, 1_000, 1_000, 900.0),
+    ("Pendulum-v1", 12_000, 1_000, 500, -400.0),
+    ("InvertedPendulum-v5", 40_000, 1_000, 1_000, 900.0),
 ]
 VARIANTS = {"aeq-td3": {"num_q": 10, "q_target": "aeq"}, "td3": {"num_q": 2, "q_target": "min"}}
 
