@@ -276,7 +276,8 @@ class AEQTD3:
     def update_critics(self, data: Batch):
         args = self.args
         with torch.no_grad():
-            # TD3's target policy smoothing
+            # TD3's target policy smoothing, the noise scaled by the action range as in CleanRL (the authors'
+            # is unscaled: the same for actions in [-1, 1])
             noise = (torch.randn_like(data.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
             next_actions = self.actor_target(data.next_obs) + noise * self.actor_target.action_scale
             next_actions = next_actions.clamp(self.action_low, self.action_high)
