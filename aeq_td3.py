@@ -363,6 +363,9 @@ def stop_if_diverged(nonfinite, global_step, run_dir):
 
 def train(args: Args):
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = f"runs/{run_name}"
+    if os.path.exists(run_dir):  # never write into another run's logs
+        raise UsageError(f"{run_dir} already exists: a run with this env, name and seed started this second")
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -393,9 +396,6 @@ def train(args: Args):
     agent = AEQTD3(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
-    run_dir = f"runs/{run_name}"
-    if os.path.exists(run_dir):  # never write into another run's logs
-        raise UsageError(f"{run_dir} already exists: a run with this env, name and seed started this second")
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     eval_file = open(f"{run_dir}/evaluations.csv", "w", newline="")
