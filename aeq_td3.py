@@ -1,6 +1,7 @@
 # AEQ-TD3: TD3 whose critic target is the ensemble mean penalised by the critics' standard
 # deviation, scaled by how familiar the replayed transition is (Gong et al., IJCAI-23, Algorithm 1).
 import csv
+import json
 import math
 import os
 import random
@@ -23,6 +24,8 @@ from tqdm import tqdm
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
+    run_name: str | None = None
+    """the run's folder under runs/ (default: {env_id}__{exp_name}__{seed}__{unix time})"""
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
@@ -81,8 +84,10 @@ class Args:
     """the number of episodes of each evaluation"""
 
 
+SCRIPT = "aeq_td3"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
+MAX_SEED = 2**32 - 1 - 100
 
 
 class UsageError(Exception):
@@ -102,6 +107,10 @@ def check_args(args: Args) -> None:
     for name in ("policy_noise", "exploration_noise", "noise_clip", "learning_starts"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
+        raise UsageError(f"--seed must lie in [0, {MAX_SEED}], got {args.seed}")
+    if args.run_name is not None and (not args.run_name or os.sep in args.run_name or args.run_name in (".", "..")):
+        raise UsageError(f"--run-name {args.run_name!r} must be a plain folder name (no {os.sep!r})")
     if not 0 < args.gamma <= 1:
         raise UsageError(f"--gamma must lie in (0, 1], got {args.gamma}")
     if args.tau > 1:
@@ -362,10 +371,11 @@ def stop_if_diverged(nonfinite, global_step, run_dir):
 
 
 def train(args: Args):
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if os.path.exists(run_dir):  # never write into another run's logs
-        raise UsageError(f"{run_dir} already exists: a run with this env, name and seed started this second")
+        raise UsageError(f"{run_dir} already exists: choose another --run-name" if args.run_name else
+                         f"{run_dir} already exists: a run with this env, name and seed started this second")
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -397,6 +407,8 @@ def train(args: Args):
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
     writer = SummaryWriter(run_dir)
+    with open(f"{run_dir}/args.json", "w") as f:  # what scripts/summarize_runs.py (and a resume) read back
+        json.dump({"script": SCRIPT, "args": asdict(args)}, f, indent=1)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     eval_file = open(f"{run_dir}/evaluations.csv", "w", newline="")
     eval_csv = csv.writer(eval_file)

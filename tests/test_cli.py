@@ -96,6 +96,16 @@ def test_smoke_run_logs_aeq_scalars(runs, tiny_args):
     np.testing.assert_allclose([v for _, v in logged["eval/return_mean"]], [float(r[1]) for r in rows], rtol=1e-5)
 
 
+def test_run_folder_records_script_and_args(runs, script_name, tiny_args):
+    import json
+
+    _, run_dir = runs["a"]
+    saved = json.loads((run_dir / "args.json").read_text())
+    assert saved["script"] == script_name
+    assert saved["args"]["seed"] == 1 and saved["args"]["env_id"] == "Hopper-v5"
+    assert saved["args"]["total_timesteps"] == arg_value(tiny_args, "--total-timesteps")
+
+
 def test_same_seed_reproduces_and_other_seed_differs(runs):
     a, b, c = ((runs[k][1] / "evaluations.csv").read_bytes() for k in "abc")
     assert a == b
@@ -106,7 +116,7 @@ def test_checkpoint_loads_into_actor_and_critics_td3(runs, script_name, td3):
     if script_name != "aeq_td3":
         pytest.skip("TD3's Actor")
     _, run_dir = runs["a"]
-    models = [p for p in run_dir.iterdir() if p.name != "evaluations.csv" and not p.name.startswith("events.")]
+    models = list(run_dir.glob("*.cleanrl_model"))
     assert len(models) == 1, models
     ckpt = torch.load(models[0], map_location="cpu", weights_only=True)
     args = ckpt["args"]
@@ -155,6 +165,9 @@ BAD_INPUTS = [
     ("gamma-above-one", ["--gamma", "1.5"], "--gamma"),
     ("beta-b-nan", ["--beta-b", "nan"], "--beta-b"),
     ("learning-rate-inf", ["--learning-rate", "inf"], "--learning-rate"),
+    ("negative-seed", ["--seed", "-1"], "--seed"),  # gymnasium's seeding would raise after runs/ was made
+    ("seed-too-large", ["--seed", str(2**32)], "--seed"),
+    ("run-name-with-a-slash", ["--run-name", "a/b"], "--run-name"),
 ]
 
 
