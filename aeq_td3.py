@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Literal, NamedTuple
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -83,11 +84,23 @@ class Args:
     eval_episodes: int = 10
     """the number of episodes of each evaluation"""
 
+    # Instruments (Section 5.3-5.4); they never change the run they measure
+    bias_eval_frequency: int = 0
+    """measure the critics' estimation bias every this many steps into bias.csv (0: never; the paper: 50000)"""
+    bias_eval_states: int = 1000
+    """the number of replayed states whose true Q the bias measurement rolls out"""
+    track_indices: tuple[int, ...] = ()
+    """replay-buffer slots whose count and familiarity go into familiarity.csv (Fig. 4: 0 100000 ... 400000)"""
+    track_frequency: int = 1000
+    """write the tracked slots' counts every this many steps"""
+
 
 SCRIPT = "aeq_td3"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 MAX_SEED = 2**32 - 1 - 100
+BIAS_HORIZON = 1000  # TD3's bias rollouts: until termination or this many steps (gamma^1000 < 5e-5)
+BIAS_SEED_OFFSET = 200  # the measured states are drawn from a generator seeded with seed + this
 
 
 class UsageError(Exception):
@@ -99,12 +112,12 @@ def check_args(args: Args) -> None:
         value = getattr(args, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise UsageError(f"--{f.name.replace('_', '-')} must be finite, got {value}")
-    positive = ("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min",
-                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau")
+    positive = ("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "policy_frequency",
+                "eval_frequency", "eval_episodes", "learning_rate", "tau", "bias_eval_states", "track_frequency")
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("policy_noise", "exploration_noise", "noise_clip", "learning_starts"):
+    for name in ("policy_noise", "exploration_noise", "noise_clip", "learning_starts", "bias_eval_frequency"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
@@ -123,6 +136,13 @@ def check_args(args: Args) -> None:
     if args.eval_frequency > args.total_timesteps:
         raise UsageError(f"--eval-frequency {args.eval_frequency} exceeds --total-timesteps "
                          f"{args.total_timesteps}: the run would never be evaluated")
+    if args.bias_eval_frequency > args.total_timesteps:
+        raise UsageError(f"--bias-eval-frequency {args.bias_eval_frequency} exceeds --total-timesteps "
+                         f"{args.total_timesteps}: the bias would never be measured")
+    for index in args.track_indices:
+        if not 0 <= index < args.buffer_size:
+            raise UsageError(f"--track-indices {index} is not a slot of the buffer (0 .. --buffer-size - 1 = "
+                             f"{args.buffer_size - 1})")
     if args.q_target in STD_TARGETS and args.num_q < 2:
         raise UsageError(f"--q-target {args.q_target} needs the critics' standard deviation: --num-q must be >= 2")
     if args.q_target == "redq" and args.num_min > args.num_q:
@@ -142,6 +162,40 @@ def make_env(env_id, seed, capture_video=False, run_name=None):
         return env
 
     return thunk
+
+
+# What restores a MuJoCo simulator to the state it had when an observation was taken. qpos and qvel alone are
+# not enough: the constraint solver warm-starts from qacc_warmstart, and without it a restored Hopper or
+# Walker2d diverges from the stored next observation in the last bits on a few % of steps (tests check the
+# restore reproduces it exactly). ACT covers models with activation dynamics (empty for the paper's tasks).
+SIM_STATE = (mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_ACT
+             | mujoco.mjtState.mjSTATE_WARMSTART)
+
+
+def has_sim_state(env):
+    u = env.unwrapped
+    return isinstance(getattr(u, "model", None), mujoco.MjModel) and isinstance(getattr(u, "data", None), mujoco.MjData)
+
+
+def sim_state_size(env):
+    return mujoco.mj_stateSize(env.unwrapped.model, SIM_STATE)
+
+
+def get_sim_state(env, out=None):
+    """The simulator state behind env's current observation, as float64 (exact)."""
+    u = env.unwrapped
+    out = np.empty(sim_state_size(env)) if out is None else out
+    mujoco.mj_getState(u.model, u.data, out, SIM_STATE)
+    return out
+
+
+def set_sim_state(env, state):
+    u = env.unwrapped
+    mujoco.mj_setState(u.model, u.data, np.asarray(state, dtype=np.float64), SIM_STATE)
+    # recompute the derived quantities, as MujocoEnv.set_state does. (Ant and Humanoid still differ in the
+    # first step's reward: gymnasium reads the body positions of the last substep's mj_forward before stepping,
+    # which this recomputes at the state itself; the next observation is exact.)
+    mujoco.mj_forward(u.model, u.data)
 
 
 class Actor(nn.Module):
@@ -201,9 +255,11 @@ class ReplayBuffer:
 
     `counts[i]` is how often slot i's transition has been drawn; `max_count` (a 0-dim tensor, so reading
     it costs no device sync) is the largest count any transition ever reached, evicted ones included.
+    With `sim_state_dim` > 0 it also keeps, on the CPU, the simulator state of each transition's s (the
+    bias measurement restores it); `num_added` counts every add() (slot i holds add number i + k * capacity).
     """
 
-    def __init__(self, capacity, obs_dim, act_dim, device="cpu"):
+    def __init__(self, capacity, obs_dim, act_dim, device="cpu", sim_state_dim=0):
         self.capacity, self.device = capacity, torch.device(device)
         # one row per transition, so sample() gathers a drawn transition in one contiguous read
         self.fields = [obs_dim, act_dim, 1, obs_dim, 1]
@@ -211,18 +267,22 @@ class ReplayBuffer:
         self.obs, self.actions, self.rewards, self.next_obs, self.dones = self.storage.split(self.fields, dim=1)
         self.counts = torch.zeros(capacity, dtype=torch.int64, device=self.device)
         self.max_count = torch.zeros((), dtype=torch.int64, device=self.device)
-        self.ptr, self.size = 0, 0
+        self.sim_states = np.zeros((capacity, sim_state_dim)) if sim_state_dim else None
+        self.ptr, self.size, self.num_added = 0, 0, 0
 
     def __len__(self):
         return self.size
 
-    def add(self, obs, action, reward, next_obs, terminated):
+    def add(self, obs, action, reward, next_obs, terminated, sim_state=None):
         i = self.ptr
         row = np.concatenate([np.ravel(obs), np.ravel(action), [reward], np.ravel(next_obs), [float(terminated)]])
         self.storage[i] = torch.as_tensor(row, dtype=torch.float32)  # one host-to-device copy
         self.counts[i] = 0  # a new transition has never been replayed
+        if self.sim_states is not None:
+            self.sim_states[i] = sim_state
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        self.num_added += 1
 
     def sample(self, batch_size):
         idx = torch.randint(self.size, (batch_size,), device=self.device)
@@ -234,6 +294,26 @@ class ReplayBuffer:
         familiarity = (count - 1).float() / self.max_count  # Eq. 10, after the increment: 0 on the first draw
         obs, actions, rewards, next_obs, dones = self.storage[idx].split(self.fields, dim=1)
         return Batch(obs, actions, rewards.squeeze(1), next_obs, dones.squeeze(1), familiarity, idx)
+
+    def sample_uncounted(self, n, generator):
+        """n stored slots drawn uniformly (with replacement, as sample()) from `generator`, a CPU
+        torch.Generator, with their observations and simulator states. A measurement, not a replay: no
+        count, no c_max and no global random state changes.
+
+        Returns (indices [n] on the CPU, obs [n, obs_dim] on `device`, sim_states [n, dim] float64 or None).
+        """
+        idx = torch.randint(self.size, (n,), generator=generator)
+        sim_states = None if self.sim_states is None else self.sim_states[idx.numpy()]
+        return idx, self.obs[idx.to(self.device)], sim_states
+
+    def slots(self, indices):
+        """For each slot in `indices` (a CPU int64 tensor): the add number of the transition now in it (-1 if
+        never filled) and its replay count, with the current c_max. Changes nothing."""
+        added = torch.full_like(indices, -1)
+        filled = indices < self.num_added
+        # the latest add k < num_added with k = index (mod capacity)
+        added[filled] = indices[filled] + (self.num_added - 1 - indices[filled]) // self.capacity * self.capacity
+        return added, self.counts[indices.to(self.device)].cpu(), int(self.max_count)
 
 
 def ensemble_target(next_q, familiarity, mode, beta_b, beta_s, num_min=2):
@@ -333,10 +413,11 @@ def step_env(env, obs, action, rb):
 
     Returns the observation to act on next and RecordEpisodeStatistics' info of a finished episode (or None).
     """
+    sim_state = None if rb.sim_states is None else get_sim_state(env)  # the state of obs itself, before the step
     next_obs, reward, terminated, truncated, info = env.step(action)
     # Gymnasium 1.x: bootstrap through truncation (done = terminated), and next_obs is always this episode's
     # own last observation, so no stored transition crosses an episode boundary
-    rb.add(obs, action, reward, next_obs, terminated)
+    rb.add(obs, action, reward, next_obs, terminated, sim_state)
     if terminated or truncated:
         next_obs, _ = env.reset()
         return next_obs, info["episode"]
@@ -357,6 +438,147 @@ def evaluate(actor, env, episodes, device):
         returns.append(ret)
         lengths.append(length)
     return np.array(returns), np.array(lengths)
+
+
+@torch.no_grad()
+def discounted_returns(sims, policy, obs, gamma, horizon):
+    """Rolls the simulators `sims` (unwrapped envs: no time limit) out in lockstep from their current states,
+    one batched `policy` call per step for all of them, each until it terminates or `horizon` steps.
+
+    obs: [n, obs_dim] tensor of their current observations, on the policy's device. Returns the n discounted
+    returns sum_t gamma^t r_t (float64).
+    """
+    returns = np.zeros(len(sims))
+    active = np.arange(len(sims))  # the simulators still running, in order
+    discount = 1.0
+    for _ in range(horizon):
+        actions = policy(obs).cpu().numpy()
+        alive, next_obs = [], []
+        for j, i in enumerate(active):
+            o, reward, terminated, truncated, _ = sims[i].step(actions[j])
+            returns[i] += discount * float(reward)
+            if not (terminated or truncated):  # an unwrapped MuJoCo env never truncates
+                alive.append(j)
+                next_obs.append(o)
+        discount *= gamma
+        if not alive:
+            break
+        active = active[alive]
+        obs = torch.as_tensor(np.stack(next_obs), dtype=torch.float32, device=obs.device)
+    return returns
+
+
+def bias_statistics(q, returns):
+    """The bias.csv row (without the step) from each state's Q estimate and Monte-Carlo return."""
+    bias = q - returns
+    normalized = bias / np.maximum(np.abs(returns), 10.0)  # REDQ's normalisation, per state
+    # population standard deviations over the measured states, as REDQ's logger reports them
+    return {"q_mean": q.mean(), "mc_return_mean": returns.mean(), "bias_mean": bias.mean(), "bias_std": bias.std(),
+            "normalized_bias_mean": normalized.mean(), "normalized_bias_std": normalized.std()}
+
+
+class CsvLog:
+    """Rows appended to a CSV file, each flushed at once; the header is written when the file is empty."""
+
+    def __init__(self, path, columns):
+        self.file = open(path, "a", newline="")
+        self.writer = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.writer.writerow(columns)
+            self.file.flush()
+
+    def write(self, rows):
+        self.writer.writerows(rows)
+        self.file.flush()
+
+    def close(self):
+        self.file.close()
+
+
+BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",
+                "normalized_bias_std")
+
+
+class BiasMeter:
+    """The critics' estimation bias (Section 5.4, Figs. 6-7) in TD3's setting, into bias.csv and TensorBoard.
+
+    States s drawn uniformly from the replay buffer (not counted as replays) are restored exactly in the
+    meter's own simulators; from each, the current deterministic policy acts until termination or `horizon`
+    steps, and the discounted return is the true Q(s, pi(s)) (the critics bootstrap through truncation, so the
+    time limit is ignored). bias = the ensemble mean Q(s, pi(s)) - that return. (The authors' code restores the
+    state stored after the step, that of s', while it evaluates Q at s, and draws with its counting sample().)
+    Its random state is its own generator, so measuring never changes the run it measures.
+    """
+
+    def __init__(self, env_id, num_states, gamma, seed, path, horizon=BIAS_HORIZON):
+        self.envs = [gym.make(env_id) for _ in range(num_states)]  # made once, never the training or eval envs
+        self.sims = [env.unwrapped for env in self.envs]
+        self.num_states, self.gamma, self.horizon = num_states, gamma, horizon
+        self.generator = torch.Generator().manual_seed(seed)
+        self.measurements = 0
+        self.log = CsvLog(path, BIAS_COLUMNS)
+
+    @torch.no_grad()
+    def measure(self, actor, qf, rb):
+        """Returns each measured state's ensemble mean Q(s, pi(s)) and its discounted return (numpy [M])."""
+        _, obs, sim_states = rb.sample_uncounted(self.num_states, self.generator)
+        for sim, state in zip(self.sims, sim_states):
+            set_sim_state(sim, state)
+        q = qf(obs, actor(obs)).mean(dim=1).double().cpu().numpy()
+        return q, discounted_returns(self.sims, actor, obs, self.gamma, self.horizon)
+
+    def record(self, global_step, actor, qf, rb, writer):
+        stats = bias_statistics(*self.measure(actor, qf, rb))
+        self.log.write([[global_step, *stats.values()]])
+        for name, value in stats.items():
+            writer.add_scalar(f"bias/{name}", value, global_step)
+        self.measurements += 1
+        return stats
+
+    def state_dict(self):
+        return {"generator": self.generator.get_state(), "measurements": self.measurements}
+
+    def load_state_dict(self, state):
+        self.generator.set_state(state["generator"])
+        self.measurements = state["measurements"]
+
+    def close(self):
+        self.log.close()
+        for env in self.envs:
+            env.close()
+
+
+FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
+
+
+class FamiliarityTracker:
+    """Fig. 4 in a real run: the replay count and familiarity of chosen buffer slots, into familiarity.csv.
+
+    A row per filled tracked slot: `transition` is the add number of the transition now in it (index +
+    k * capacity), so a slot refilled after eviction shows a new value and its count restarts from 0.
+    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max; it is left empty while count is 0:
+    F is only defined at a draw, and a 0 there would read as "drawn once". Reading it changes nothing.
+    """
+
+    def __init__(self, indices, path):
+        self.indices = torch.tensor(sorted(set(indices)), dtype=torch.int64)
+        self.log = CsvLog(path, FAMILIARITY_COLUMNS)
+
+    def record(self, global_step, rb):
+        added, counts, c_max = rb.slots(self.indices)
+        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else ""]
+                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
+
+    def close(self):
+        self.log.close()
+
+
+def log_familiarity_distribution(writer, familiarity, global_step):
+    """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
+    writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
+    levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
+    for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
+        writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
 
 
 class TrainingDiverged(Exception):
@@ -393,6 +615,9 @@ def train(args: Args):
     if not isinstance(env.observation_space, gym.spaces.Box):
         raise UsageError(f"--env-id {args.env_id} has {type(env.observation_space).__name__} observations; "
                          "AEQ-TD3 needs flat (Box) observations")
+    if args.bias_eval_frequency and not has_sim_state(env):
+        raise UsageError(f"--bias-eval-frequency needs a MuJoCo env (it restores simulator states); --env-id "
+                         f"{args.env_id} has none")
     if args.track:
         try:
             import wandb
@@ -404,7 +629,8 @@ def train(args: Args):
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQTD3(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device,
+                      sim_state_dim=sim_state_size(env) if args.bias_eval_frequency else 0)
 
     writer = SummaryWriter(run_dir)
     with open(f"{run_dir}/args.json", "w") as f:  # what scripts/summarize_runs.py (and a resume) read back
@@ -415,6 +641,12 @@ def train(args: Args):
     eval_csv.writerow(["global_step", "return_mean", "return_std", "length_mean"])
     eval_file.flush()
     eval_means = []
+    bias_meter = tracker = None
+    if args.bias_eval_frequency:
+        bias_meter = BiasMeter(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
+                               f"{run_dir}/bias.csv")
+    if args.track_indices:
+        tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
 
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
@@ -450,6 +682,7 @@ def train(args: Args):
                     for name, value in stats.items():
                         writer.add_scalar(name, value.item(), global_step)
                     writer.add_scalar("aeq/max_count", rb.max_count.item(), global_step)
+                    log_familiarity_distribution(writer, data.familiarity, global_step)
                     if actor_loss is not None:
                         writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
                     sps = int(global_step / (time.time() - start_time))
@@ -462,6 +695,11 @@ def train(args: Args):
                 eval_file.flush()
                 eval_means.append(returns.mean())
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
+            if bias_meter is not None and (global_step + 1) % args.bias_eval_frequency == 0:
+                stop_if_diverged(nonfinite, global_step, run_dir)  # a NaN actor would drive the simulators
+                bias_meter.record(global_step + 1, agent.actor, agent.qf, rb, writer)
+            if tracker is not None and (global_step + 1) % args.track_frequency == 0:
+                tracker.record(global_step + 1, rb)
 
         stop_if_diverged(nonfinite, args.total_timesteps, run_dir)
         # the paper's score: the mean of the last 10 evaluations
@@ -478,6 +716,9 @@ def train(args: Args):
     finally:
         progress.close()
         eval_file.close()
+        for instrument in (bias_meter, tracker):
+            if instrument is not None:
+                instrument.close()
         writer.close()
         env.close()
         eval_env.close()
