@@ -1,0 +1,266 @@
+"""The instruments of Sections 5.3-5.4: estimation bias (bias.csv) and tracked familiarity (familiarity.csv).
+
+Shared checks (simulator-state restore, rollouts, tracking, flags, the instrumented run) run over every
+script in SCRIPTS; BiasMeter's replay-buffer setting is TD3's (the `td3` fixture).
+"""
+import csv
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+class RecordSteps(gym.Wrapper):
+    """Keeps every float64 observation and reward env.step returns, before the buffer casts them."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.next_obs, self.rewards = [], []
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.next_obs.append(np.array(obs))
+        self.rewards.append(reward)
+        return obs, reward, terminated, truncated, info
+
+
+def collect(algo, env_id, steps, seed=0):
+    """`steps` random-action transitions stored by step_env (episodes end and reset in between)."""
+    env = gym.wrappers.RecordEpisodeStatistics(RecordSteps(gym.make(env_id)))  # as make_env's envs
+    rb = algo.ReplayBuffer(steps, *env.observation_space.shape, *env.action_space.shape,
+                           sim_state_dim=algo.sim_state_size(env))
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        obs, _ = algo.step_env(env, obs, env.action_space.sample(), rb)
+    return env.env, rb
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
+def test_restored_state_reproduces_the_stored_next_observation_exactly(algo, env_id):
+    # Hopper terminates within ~20-40 random steps, so 300 steps cover many resets and episode starts
+    env, rb = collect(algo, env_id, 300)
+    sim = gym.make(env_id).unwrapped
+    for i in range(len(rb)):
+        algo.set_sim_state(sim, rb.sim_states[i])
+        next_obs, reward, *_ = sim.step(rb.actions[i].numpy())
+        np.testing.assert_array_equal(next_obs, env.next_obs[i], err_msg=f"transition {i}")
+        assert reward == env.rewards[i]
+        # the observation of the restored state is the stored one (the buffer keeps float32)
+        algo.set_sim_state(sim, rb.sim_states[i])
+        np.testing.assert_array_equal(sim._get_obs().astype(np.float32), rb.obs[i].numpy())
+
+
+class ConstantReward:
+    """An unwrapped-style env: reward 2 per step, terminates after `length` steps; obs = [steps taken]."""
+
+    def __init__(self, length):
+        self.length, self.t = length, 0
+
+    def step(self, action):
+        self.t += 1
+        return np.array([self.t], dtype=np.float64), 2.0, self.t >= self.length, False, {}
+
+
+def test_mc_return_matches_hand_computation_and_batches_the_policy(algo):
+    gamma, horizon = 0.9, 6
+    lengths = [1, 3, 6, 10]  # the last runs into the horizon
+    sims = [ConstantReward(n) for n in lengths]
+    batch_sizes = []
+
+    def policy(obs):
+        batch_sizes.append(len(obs))
+        return torch.zeros(len(obs), 1)
+
+    returns = algo.discounted_returns(sims, policy, torch.zeros(len(sims), 1), gamma, horizon)
+    expected = [sum(2.0 * gamma**t for t in range(min(n, horizon))) for n in lengths]
+    np.testing.assert_allclose(returns, expected, rtol=1e-12)
+    # one policy call per step, for all simulators still running
+    assert batch_sizes == [4, 3, 3, 2, 2, 2]
+    assert [sim.t for sim in sims] == [1, 3, 6, 6]
+
+
+def test_batched_rollout_equals_one_state_at_a_time(algo):
+    env, rb = collect(algo, "Hopper-v5", 200, seed=1)
+    picks = [0, 17, 60, 61, 123, 199]
+
+    def policy(obs):  # elementwise, so batching cannot change its output
+        return torch.tanh(obs[:, 2:5] * 3.0)
+
+    def restored():
+        sims = [gym.make("Hopper-v5").unwrapped for _ in picks]
+        for sim, i in zip(sims, picks):
+            algo.set_sim_state(sim, rb.sim_states[i])
+        return sims
+
+    obs = rb.obs[picks]
+    batched = algo.discounted_returns(restored(), policy, obs, 0.99, 300)
+    single = [algo.discounted_returns([sim], policy, obs[j:j + 1], 0.99, 300)[0] for j, sim in enumerate(restored())]
+    np.testing.assert_array_equal(batched, single)
+    assert len(set(batched.tolist())) == len(picks)  # the states really differ
+
+
+def test_bias_statistics_by_hand(algo):
+    q = np.array([10.0, -5.0, 3.0, 40.0])
+    returns = np.array([5.0, -20.0, 0.0, 50.0])
+    stats = algo.bias_statistics(q, returns)
+    bias = np.array([5.0, 15.0, 3.0, -10.0])
+    normalized = bias / np.array([10.0, 20.0, 10.0, 50.0])  # max(|return|, 10)
+    assert list(stats) == list(algo.BIAS_COLUMNS[1:])
+    np.testing.assert_allclose([stats["q_mean"], stats["mc_return_mean"], stats["bias_mean"], stats["bias_std"]],
+                               [q.mean(), returns.mean(), bias.mean(), bias.std()])
+    np.testing.assert_allclose([stats["normalized_bias_mean"], stats["normalized_bias_std"]],
+                               [normalized.mean(), normalized.std()])
+
+
+def test_bias_meter_measures_without_touching_the_run(td3, tmp_path):
+    torch.manual_seed(0)
+    env, rb = collect(td3, "Hopper-v5", 150)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor = td3.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
+    qf = td3.CriticEnsemble(3, obs_dim, act_dim)
+    for _ in range(5):
+        rb.sample(16)
+    counts, c_max = rb.counts.clone(), rb.max_count.clone()
+    meter = td3.BiasMeter("Hopper-v5", 8, 0.99, seed=5, path=tmp_path / "bias.csv")
+    saved = meter.state_dict()
+    torch_state, np_state = torch.get_rng_state(), np.random.get_state()
+    q, returns = meter.measure(actor, qf, rb)
+    # a measurement is not a replay, and draws from its own generator only
+    assert torch.equal(rb.counts, counts) and torch.equal(rb.max_count, c_max)
+    assert torch.equal(torch.get_rng_state(), torch_state)
+    assert all(np.array_equal(a, b) for a, b in zip(np.random.get_state(), np_state))
+    # the same draws from the saved generator, restored in fresh simulators, give the same numbers
+    idx, obs, states = rb.sample_uncounted(8, torch.Generator().set_state(saved["generator"]))
+    with torch.no_grad():
+        np.testing.assert_allclose(q, qf(obs, actor(obs)).mean(dim=1).numpy(), rtol=1e-6)
+    sims = [gym.make("Hopper-v5").unwrapped for _ in range(8)]
+    for sim, s in zip(sims, states):
+        td3.set_sim_state(sim, s)
+    np.testing.assert_array_equal(returns, td3.discounted_returns(sims, actor, obs, 0.99, td3.BIAS_HORIZON))
+    other = td3.BiasMeter("Hopper-v5", 8, 0.99, seed=99, path=tmp_path / "other.csv")
+    other.load_state_dict(saved)
+    np.testing.assert_array_equal(other.measure(actor, qf, rb)[1], returns)
+    meter.close()
+    other.close()
+
+
+@settings(max_examples=25, deadline=None)
+@given(capacity=st.integers(2, 12), batch=st.integers(1, 8), steps=st.integers(1, 60),
+       tracked=st.lists(st.integers(0, 11), min_size=1, max_size=4), seed=st.integers(0, 2**16))
+def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_factory, capacity, batch, steps,
+                                                                 tracked, seed):
+    """Whatever the sizes: per (slot, transition) the count never falls, F is (count - 1) / c_max (empty at 0),
+    a slot's transition is index + k * capacity, and a refilled slot starts a new transition."""
+    tracked = [i % capacity for i in tracked]
+    path = tmp_path_factory.mktemp("track") / "familiarity.csv"
+    torch.manual_seed(seed)
+    rb = algo.ReplayBuffer(capacity, 1, 1)
+    tracker = algo.FamiliarityTracker(tracked, path)
+    for t in range(steps):
+        rb.add(np.array([t]), np.array([0.0]), 0.0, np.array([t + 1]), False)
+        rb.sample(batch)
+        tracker.record(t + 1, rb)
+    tracker.close()
+    header, rows = read_csv(path)
+    assert header == list(algo.FAMILIARITY_COLUMNS)
+    last = {}
+    for step, index, transition, count, familiarity in rows:
+        step, index, transition, count = int(step), int(index), int(transition), int(count)
+        assert index in tracked and transition % capacity == index and transition < step
+        assert transition == index + (step - 1 - index) // capacity * capacity  # the newest add into the slot
+        if index in last and last[index][0] == transition:
+            assert count >= last[index][1]
+        elif index in last:
+            assert transition > last[index][0]  # refilled: a new transition
+        last[index] = (transition, count)
+        assert (familiarity == "") == (count == 0)
+        assert familiarity == "" or 0 <= float(familiarity) < 1
+    # every tracked slot appears from the step its first transition was stored
+    assert {int(r[1]) for r in rows} == {i for i in tracked if i < steps}
+
+
+def run_main(algo, argv, monkeypatch):
+    monkeypatch.setattr(sys, "argv", [algo.__name__, *argv])
+    with pytest.raises(SystemExit) as exc:
+        algo.main()
+    return str(exc.value.code)
+
+
+BAD_INSTRUMENT_FLAGS = [
+    (["--bias-eval-frequency", "-5"], "--bias-eval-frequency"),
+    (["--bias-eval-frequency", "100", "--bias-eval-states", "0"], "--bias-eval-states"),
+    (["--bias-eval-frequency", "5000"], "--bias-eval-frequency"),  # beyond --total-timesteps: never measured
+    (["--track-indices", "1000"], "--track-indices"),  # --buffer-size 1000
+    (["--track-indices", "-1"], "--track-indices"),
+    (["--track-indices", "3", "--track-frequency", "0"], "--track-frequency"),
+    (["--env-id", "Pendulum-v1", "--bias-eval-frequency", "100"], "MuJoCo"),
+]
+
+
+@pytest.mark.parametrize("extra,needle", BAD_INSTRUMENT_FLAGS, ids=[" ".join(b[0]) for b in BAD_INSTRUMENT_FLAGS])
+def test_bad_instrument_flags_fail_in_one_line_before_any_run_folder(algo, tiny_args, extra, needle, tmp_path,
+                                                                       monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    message = run_main(algo, tiny_args + extra, monkeypatch)
+    assert message.startswith("error: ") and needle in message and "\n" not in message, message
+    assert not (tmp_path / "runs").exists()
+
+
+INSTRUMENTS = ["--bias-eval-frequency", "100", "--bias-eval-states", "16", "--track-indices", "0", "150", "999",
+               "--track-frequency", "50"]
+
+
+@pytest.fixture(scope="module")
+def instrumented(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
+    """The tiny run with and without every instrument, in parallel."""
+    cwds = {k: tmp_path_factory.mktemp(k) for k in ("plain", "measured")}
+    with ThreadPoolExecutor(2) as pool:
+        futures = {k: pool.submit(run_script, script_name, tiny_args + (INSTRUMENTS if k == "measured" else []),
+                                  cwds[k]) for k in cwds}
+        procs = {k: f.result() for k, f in futures.items()}
+    for k, proc in procs.items():
+        assert proc.returncode == 0, f"{k} run failed:\n{proc.stdout}\n{proc.stderr}"
+    return {k: find_run_dir(cwds[k]) for k in cwds}
+
+
+def test_instruments_do_not_change_the_run(instrumented):
+    plain = (instrumented["plain"] / "evaluations.csv").read_text()
+    assert plain == (instrumented["measured"] / "evaluations.csv").read_text()
+    assert not (instrumented["plain"] / "bias.csv").exists()
+    assert not (instrumented["plain"] / "familiarity.csv").exists()
+
+
+def test_instrumented_run_writes_bias_and_familiarity(algo, instrumented):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = instrumented["measured"]
+    header, rows = read_csv(run / "bias.csv")
+    assert header == list(algo.BIAS_COLUMNS)
+    assert [int(r[0]) for r in rows] == [100, 200]  # --bias-eval-frequency 100, 200 steps
+    values = np.array(rows, dtype=float)
+    assert np.isfinite(values).all()
+    np.testing.assert_allclose(values[:, 3], values[:, 1] - values[:, 2], rtol=1e-9, atol=1e-9)  # bias = Q - return
+    header, rows = read_csv(run / "familiarity.csv")
+    assert header == list(algo.FAMILIARITY_COLUMNS)
+    # slot 999 of the 1000-slot buffer is never filled in 200 steps; slot 150 from step 151 on
+    assert sorted({(int(r[0]), int(r[1])) for r in rows}) == [(50, 0), (100, 0), (150, 0), (200, 0), (200, 150)]
+    acc = EventAccumulator(str(run), size_guidance={"scalars": 0, "histograms": 0})
+    acc.Reload()
+    tags = acc.Tags()
+    assert {f"bias/{c}" for c in algo.BIAS_COLUMNS[1:]} <= set(tags["scalars"])
+    assert {"aeq/familiarity_p10", "aeq/familiarity_p50", "aeq/familiarity_p90"} <= set(tags["scalars"])
+    assert "aeq/familiarity_batch" in tags["histograms"]
+    p10, p90 = (np.array([e.value for e in acc.Scalars(f"aeq/familiarity_p{p}")]) for p in (10, 90))
+    assert (0 <= p10).all() and (p10 <= p90).all() and (p90 < 1).all()
