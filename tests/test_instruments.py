@@ -264,3 +264,13 @@ def test_instrumented_run_writes_bias_and_familiarity(algo, instrumented):
     assert "aeq/familiarity_batch" in tags["histograms"]
     p10, p90 = (np.array([e.value for e in acc.Scalars(f"aeq/familiarity_p{p}")]) for p in (10, 90))
     assert (0 <= p10).all() and (p10 <= p90).all() and (p90 < 1).all()
+
+
+def test_bias_cost_benchmark_runs(tmp_path):
+    from benchmarks.bias_cost import main
+
+    result = main(["--states", "4", "--horizon", "5", "--train-steps", "3", "--rounds", "1", "--prefill", "300",
+                   "--num-q", "2", "--threads", "1", "--json", str(tmp_path / "cost.json")])
+    assert result["states"] == 4 and result["measure_s"] > 0 and result["train_sps"] > 0
+    assert result["fraction"] == pytest.approx(result["measure_s"] / (result["frequency"] / result["train_sps"]))
+    assert (tmp_path / "cost.json").exists()
