@@ -1,9 +1,9 @@
 """Shared fixtures for the AEQ tests.
 
 SCRIPTS lists the single-file algorithms that share the ReplayBuffer, ensemble_target, CriticEnsemble,
-check_args, step_env and the command-line conventions. Add "aeq_sac" here once it exists and every shared
-check runs over it too. Checks that only hold for TD3 (the actor loss over all N critics, target policy
-smoothing, AEQTD3's update methods) use the `td3` fixture instead.
+check_args, step_env, evaluate and the command-line conventions: every shared check runs over each of them.
+Checks that only hold for TD3 (target policy smoothing, AEQTD3's update methods) use the `td3` fixture
+instead; SAC's own checks are in tests/test_sac.py.
 """
 import importlib
 import os
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPTS = ["aeq_td3"]
+SCRIPTS = ["aeq_td3", "aeq_sac"]
 TD3_SCRIPT = "aeq_td3"
 
 # A valid run that is as small as a Hopper run can be: 200 steps, learning from step 100, an evaluation of one

@@ -1,6 +1,6 @@
 """The command line, end to end, in subprocesses (the script's absolute path, cwd = a temporary directory).
 
-Shared checks run over every script in SCRIPTS; loading the checkpoint into Actor is TD3 only.
+Every check runs over each script in SCRIPTS.
 Training runs are few and tiny (TINY_ARGS: 200 Hopper steps) and run in parallel where they are independent.
 """
 import csv
@@ -112,23 +112,22 @@ def test_same_seed_reproduces_and_other_seed_differs(runs):
     assert a != c
 
 
-def test_checkpoint_loads_into_actor_and_critics_td3(runs, script_name, td3):
-    if script_name != "aeq_td3":
-        pytest.skip("TD3's Actor")
+def test_saved_model_loads_into_actor_and_critics(runs, algo):
+    # the README's reload snippet: Actor, CriticEnsemble and evaluate of the same script
     _, run_dir = runs["a"]
     models = list(run_dir.glob("*.cleanrl_model"))
     assert len(models) == 1, models
     ckpt = torch.load(models[0], map_location="cpu", weights_only=True)
     args = ckpt["args"]
     assert args["seed"] == 1 and args["num_q"] == 3 and args["env_id"] == "Hopper-v5"
-    env = td3.make_env(args["env_id"], 0)()
+    env = algo.make_env(args["env_id"], 0)()
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = td3.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
+    actor = algo.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
     actor.load_state_dict(ckpt["actor"])
-    qf = td3.CriticEnsemble(args["num_q"], obs_dim, act_dim)
+    qf = algo.CriticEnsemble(args["num_q"], obs_dim, act_dim)
     qf.load_state_dict(ckpt["qf"])
     env.reset(seed=0)
-    returns, lengths = td3.evaluate(actor, env, 1, "cpu")
+    returns, lengths = algo.evaluate(actor, env, 1, "cpu")
     assert returns.shape == (1,) and np.isfinite(returns).all() and lengths[0] >= 1
     obs = torch.zeros(4, obs_dim)
     assert qf(obs, actor(obs)).shape == (4, 3)
