@@ -87,6 +87,16 @@ class Args:
     eval_episodes: int = 10
     """the number of episodes of each evaluation"""
 
+    # Instruments (Section 5.3-5.4); they never change the run they measure
+    bias_eval_frequency: int = 0
+    """measure the critics' estimation bias every this many steps into bias.csv (0: never)"""
+    bias_eval_states: int = 1000
+    """the number of states (the first 350 of each fresh episode) whose Monte-Carlo return the measurement takes"""
+    track_indices: tuple[int, ...] = ()
+    """replay-buffer slots whose count and familiarity go into familiarity.csv (Fig. 4: 0 100000 ... 400000)"""
+    track_frequency: int = 1000
+    """write the tracked slots' counts every this many steps"""
+
 
 SCRIPT = "aeq_sac"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
@@ -95,6 +105,9 @@ MAX_SEED = 2**32 - 1 - 100
 # REDQ's (from MBPO) target entropies; any other task gets -dim(A)
 TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # REDQ's clamp of the policy's log standard deviation
+BIAS_STATES_PER_EPISODE = 350  # REDQ's bias setting (n_mc_cutoff): the first 350 states of each episode
+BIAS_MAX_EPISODE_STEPS = 1000  # REDQ's max_ep_len: the episodes run on until termination or this many steps
+BIAS_SEED_OFFSET = 200  # the measurement's episodes and noise come from a generator seeded with seed + this
 
 
 class UsageError(Exception):
@@ -106,12 +119,12 @@ def check_args(args: Args) -> None:
         value = getattr(args, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise UsageError(f"--{f.name.replace('_', '-')} must be finite, got {value}")
-    positive = ("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio",
-                "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau")
+    positive = ("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio", "policy_frequency",
+                "eval_frequency", "eval_episodes", "learning_rate", "tau", "bias_eval_states", "track_frequency")
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("alpha", "learning_starts"):
+    for name in ("alpha", "learning_starts", "bias_eval_frequency"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
@@ -130,6 +143,13 @@ def check_args(args: Args) -> None:
     if args.eval_frequency > args.total_timesteps:
         raise UsageError(f"--eval-frequency {args.eval_frequency} exceeds --total-timesteps "
                          f"{args.total_timesteps}: the run would never be evaluated")
+    if args.bias_eval_frequency > args.total_timesteps:
+        raise UsageError(f"--bias-eval-frequency {args.bias_eval_frequency} exceeds --total-timesteps "
+                         f"{args.total_timesteps}: the bias would never be measured")
+    for index in args.track_indices:
+        if not 0 <= index < args.buffer_size:
+            raise UsageError(f"--track-indices {index} is not a slot of the buffer (0 .. --buffer-size - 1 = "
+                             f"{args.buffer_size - 1})")
     if args.q_target in STD_TARGETS and args.num_q < 2:
         raise UsageError(f"--q-target {args.q_target} needs the critics' standard deviation: --num-q must be >= 2")
     if args.q_target == "redq" and args.num_min > args.num_q:
@@ -179,11 +199,13 @@ class Actor(nn.Module):
         mean, _ = self.distribution(x)
         return torch.tanh(mean) * self.action_scale + self.action_bias
 
-    def get_action(self, x):
-        """A reparameterised sample a ~ pi(.|s), its log-probability [B], and the deterministic action."""
+    def get_action(self, x, noise=None):
+        """A reparameterised sample a ~ pi(.|s), its log-probability [B], and the deterministic action.
+
+        noise: the standard normal draws to use (default: fresh ones from torch's global generator)."""
         mean, log_std = self.distribution(x)
         std = log_std.exp()
-        u = mean + std * torch.randn_like(mean)
+        u = mean + std * (torch.randn_like(mean) if noise is None else noise)
         log_prob = tanh_gaussian_log_prob(u, mean, log_std, self.action_scale)
         action = torch.tanh(u) * self.action_scale + self.action_bias
         return action, log_prob, torch.tanh(mean) * self.action_scale + self.action_bias
@@ -246,6 +268,7 @@ class ReplayBuffer:
 
     `counts[i]` is how often slot i's transition has been drawn; `max_count` (a 0-dim tensor, so reading
     it costs no device sync) is the largest count any transition ever reached, evicted ones included.
+    `num_added` counts every add() (slot i holds add number i + k * capacity).
     """
 
     def __init__(self, capacity, obs_dim, act_dim, device="cpu"):
@@ -256,7 +279,7 @@ class ReplayBuffer:
         self.obs, self.actions, self.rewards, self.next_obs, self.dones = self.storage.split(self.fields, dim=1)
         self.counts = torch.zeros(capacity, dtype=torch.int64, device=self.device)
         self.max_count = torch.zeros((), dtype=torch.int64, device=self.device)
-        self.ptr, self.size = 0, 0
+        self.ptr, self.size, self.num_added = 0, 0, 0
 
     def __len__(self):
         return self.size
@@ -268,6 +291,7 @@ class ReplayBuffer:
         self.counts[i] = 0  # a new transition has never been replayed
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        self.num_added += 1
 
     def sample(self, batch_size):
         idx = torch.randint(self.size, (batch_size,), device=self.device)
@@ -279,6 +303,15 @@ class ReplayBuffer:
         familiarity = (count - 1).float() / self.max_count  # Eq. 10, after the increment: 0 on the first draw
         obs, actions, rewards, next_obs, dones = self.storage[idx].split(self.fields, dim=1)
         return Batch(obs, actions, rewards.squeeze(1), next_obs, dones.squeeze(1), familiarity, idx)
+
+    def slots(self, indices):
+        """For each slot in `indices` (a CPU int64 tensor): the add number of the transition now in it (-1 if
+        never filled) and its replay count, with the current c_max. Changes nothing."""
+        added = torch.full_like(indices, -1)
+        filled = indices < self.num_added
+        # the latest add k < num_added with k = index (mod capacity)
+        added[filled] = indices[filled] + (self.num_added - 1 - indices[filled]) // self.capacity * self.capacity
+        return added, self.counts[indices.to(self.device)].cpu(), int(self.max_count)
 
 
 def ensemble_target(next_q, familiarity, mode, beta_b, beta_s, num_min=2):
@@ -417,6 +450,183 @@ def evaluate(actor, env, episodes, device):
     return np.array(returns), np.array(lengths)
 
 
+def soft_returns_to_go(rewards, log_probs, alpha, gamma):
+    """REDQ's Monte-Carlo soft Q of each step of one episode: G_t = r_t + gamma (G_{t+1} - alpha log pi(a_{t+1}|s_{t+1})),
+    G_T = r_T at the episode's last step (no bootstrap, as REDQ, also when the episode was cut at its step limit)."""
+    returns = np.empty(len(rewards))
+    following = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        returns[t] = rewards[t] + gamma * following
+        following = returns[t] - alpha * log_probs[t]  # what step t contributes to step t - 1's return
+    return returns
+
+
+@torch.no_grad()
+def episode_rollouts(envs, policy, seeds, generators, keep, max_steps, device):
+    """One fresh episode in each of `envs`, all stepped in lockstep with one batched `policy` call per step,
+    each until it terminates, is truncated, or reaches `max_steps`.
+
+    policy(obs [n, obs_dim], noise [n, act_dim]) -> (actions, log_probs); episode i resets with seeds[i] and
+    takes its noise from generators[i] (so it does not depend on the other episodes). Returns, per episode,
+    the observations and actions of its first `keep` steps and the rewards and log-probabilities of all its steps.
+    """
+    act_dim = envs[0].action_space.shape[0]
+    obs = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)])
+    kept_obs, kept_actions = [[] for _ in envs], [[] for _ in envs]
+    rewards, log_probs = [[] for _ in envs], [[] for _ in envs]
+    active = np.arange(len(envs))
+    for t in range(max_steps):
+        noise = torch.stack([torch.randn(act_dim, generator=generators[i]) for i in active]).to(device)
+        actions, log_prob = policy(torch.as_tensor(obs, dtype=torch.float32, device=device), noise)
+        actions, log_prob = actions.cpu().numpy(), log_prob.double().cpu().numpy()
+        alive = []
+        for j, i in enumerate(active):
+            if t < keep:
+                kept_obs[i].append(obs[j].copy())  # obs[j] is overwritten below
+                kept_actions[i].append(actions[j])
+            next_obs, reward, terminated, truncated, _ = envs[i].step(actions[j])
+            rewards[i].append(float(reward))
+            log_probs[i].append(log_prob[j])
+            if not (terminated or truncated):
+                alive.append(j)
+                obs[j] = next_obs
+        if not alive:
+            break
+        active, obs = active[alive], obs[alive]
+    return kept_obs, kept_actions, rewards, log_probs
+
+
+def bias_statistics(q, returns):
+    """The bias.csv row (without the step) from each state's Q estimate and Monte-Carlo return."""
+    bias = q - returns
+    normalized = bias / np.maximum(np.abs(returns), 10.0)  # REDQ's normalisation, per state
+    # population standard deviations over the measured states, as REDQ's logger reports them
+    return {"q_mean": q.mean(), "mc_return_mean": returns.mean(), "bias_mean": bias.mean(), "bias_std": bias.std(),
+            "normalized_bias_mean": normalized.mean(), "normalized_bias_std": normalized.std()}
+
+
+class CsvLog:
+    """Rows appended to a CSV file, each flushed at once; the header is written when the file is empty."""
+
+    def __init__(self, path, columns):
+        self.file = open(path, "a", newline="")
+        self.writer = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.writer.writerow(columns)
+            self.file.flush()
+
+    def write(self, rows):
+        self.writer.writerows(rows)
+        self.file.flush()
+
+    def close(self):
+        self.file.close()
+
+
+BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",
+                "normalized_bias_std")
+
+
+class BiasMeter:
+    """The critics' estimation bias (Section 5.4, Figs. 6-7) in REDQ's setting, into bias.csv and TensorBoard.
+
+    Fresh episodes of the current stochastic policy run in the meter's own envs (never the training or
+    evaluation envs) until termination or 1000 steps; their first 350 states, in episode order, until there are
+    M, each with the discounted return-to-go with the entropy bonus (soft_returns_to_go), are the measured
+    states. bias = the ensemble mean Q(s, a) of the action taken - that return. (REDQ keeps every state of
+    the episode that passes M; this keeps exactly M.) The episodes' seeds and noise come from the meter's own
+    generator, so measuring never changes the run it measures.
+    """
+
+    def __init__(self, env_id, num_states, gamma, seed, path):
+        self.env_id, self.num_states, self.gamma = env_id, num_states, gamma
+        self.envs = []  # made as needed (at most M), then reused
+        self.generator = torch.Generator().manual_seed(seed)
+        self.measurements = 0
+        self.log = CsvLog(path, BIAS_COLUMNS)
+
+    def _envs(self, n):
+        while len(self.envs) < n:
+            self.envs.append(gym.make(self.env_id))
+        return self.envs[:n]
+
+    @torch.no_grad()
+    def measure(self, actor, qf, alpha):
+        """Returns each measured state's ensemble mean Q(s, a) and its soft Monte-Carlo return (numpy [M])."""
+        device = actor.action_scale.device
+        obs, actions, returns = [], [], []
+        per_episode = BIAS_STATES_PER_EPISODE  # the states an episode gives, as the last round's episodes did
+        while len(returns) < self.num_states:
+            needed = self.num_states - len(returns)
+            n = min(math.ceil(needed / per_episode), self.num_states)  # enough episodes, in one lockstep round
+            seeds = torch.randint(2**31, (n,), generator=self.generator).tolist()
+            generators = [torch.Generator().manual_seed(seed) for seed in seeds]
+            rollouts = episode_rollouts(self._envs(n), lambda x, noise: actor.get_action(x, noise)[:2], seeds,
+                                        generators, BIAS_STATES_PER_EPISODE, BIAS_MAX_EPISODE_STEPS, device)
+            for episode_obs, episode_actions, rewards, log_probs in zip(*rollouts):
+                obs += episode_obs
+                actions += episode_actions
+                returns += soft_returns_to_go(rewards, log_probs, alpha, self.gamma)[:BIAS_STATES_PER_EPISODE].tolist()
+            per_episode = max(1, min(BIAS_STATES_PER_EPISODE, sum(len(o) for o in rollouts[0]) // n))
+        m = self.num_states
+        obs = torch.as_tensor(np.stack(obs[:m]), dtype=torch.float32, device=device)
+        actions = torch.as_tensor(np.stack(actions[:m]), dtype=torch.float32, device=device)
+        return qf(obs, actions).mean(dim=1).double().cpu().numpy(), np.array(returns[:m])
+
+    def record(self, global_step, agent, writer):
+        stats = bias_statistics(*self.measure(agent.actor, agent.qf, float(agent.alpha)))
+        self.log.write([[global_step, *stats.values()]])
+        for name, value in stats.items():
+            writer.add_scalar(f"bias/{name}", value, global_step)
+        self.measurements += 1
+        return stats
+
+    def state_dict(self):
+        return {"generator": self.generator.get_state(), "measurements": self.measurements}
+
+    def load_state_dict(self, state):
+        self.generator.set_state(state["generator"])
+        self.measurements = state["measurements"]
+
+    def close(self):
+        self.log.close()
+        for env in self.envs:
+            env.close()
+
+
+FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
+
+
+class FamiliarityTracker:
+    """Fig. 4 in a real run: the replay count and familiarity of chosen buffer slots, into familiarity.csv.
+
+    A row per filled tracked slot: `transition` is the add number of the transition now in it (index +
+    k * capacity), so a slot refilled after eviction shows a new value and its count restarts from 0.
+    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max; it is left empty while count is 0:
+    F is only defined at a draw, and a 0 there would read as "drawn once". Reading it changes nothing.
+    """
+
+    def __init__(self, indices, path):
+        self.indices = torch.tensor(sorted(set(indices)), dtype=torch.int64)
+        self.log = CsvLog(path, FAMILIARITY_COLUMNS)
+
+    def record(self, global_step, rb):
+        added, counts, c_max = rb.slots(self.indices)
+        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else ""]
+                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
+
+    def close(self):
+        self.log.close()
+
+
+def log_familiarity_distribution(writer, familiarity, global_step):
+    """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
+    writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
+    levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
+    for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
+        writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
+
+
 class TrainingDiverged(Exception):
     pass
 
@@ -473,6 +683,12 @@ def train(args: Args):
     eval_csv.writerow(["global_step", "return_mean", "return_std", "length_mean"])
     eval_file.flush()
     eval_means = []
+    bias_meter = tracker = None
+    if args.bias_eval_frequency:
+        bias_meter = BiasMeter(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
+                               f"{run_dir}/bias.csv")
+    if args.track_indices:
+        tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
 
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
@@ -510,6 +726,7 @@ def train(args: Args):
                     for name, value in stats.items():
                         writer.add_scalar(name, value.item(), global_step)
                     writer.add_scalar("aeq/max_count", rb.max_count.item(), global_step)
+                    log_familiarity_distribution(writer, data.familiarity, global_step)
                     sps = int(global_step / (time.time() - start_time))
                     writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -520,6 +737,11 @@ def train(args: Args):
                 eval_file.flush()
                 eval_means.append(returns.mean())
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
+            if bias_meter is not None and (global_step + 1) % args.bias_eval_frequency == 0:
+                stop_if_diverged(nonfinite, global_step, run_dir)  # a NaN policy would drive the simulators
+                bias_meter.record(global_step + 1, agent, writer)
+            if tracker is not None and (global_step + 1) % args.track_frequency == 0:
+                tracker.record(global_step + 1, rb)
 
         stop_if_diverged(nonfinite, args.total_timesteps, run_dir)
         # the paper's score: the mean of the last 10 evaluations
@@ -536,6 +758,9 @@ def train(args: Args):
     finally:
         progress.close()
         eval_file.close()
+        for instrument in (bias_meter, tracker):
+            if instrument is not None:
+                instrument.close()
         writer.close()
         env.close()
         eval_env.close()

@@ -1,8 +1,10 @@
 """The instruments of Sections 5.3-5.4: estimation bias (bias.csv) and tracked familiarity (familiarity.csv).
 
-Shared checks (simulator-state restore, rollouts, tracking, flags, the instrumented run) run over every
-script in SCRIPTS; BiasMeter's replay-buffer setting is TD3's (the `td3` fixture).
+Shared checks (bias statistics, tracking, flags, the instrumented run) run over every script in SCRIPTS.
+The bias settings differ: TD3's restores replayed states in simulators (the `td3` fixture), SAC's (REDQ's)
+rolls out fresh episodes (the `sac` fixture).
 """
+import importlib
 import csv
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -13,6 +15,11 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+
+@pytest.fixture(scope="module")
+def sac():
+    return importlib.import_module("aeq_sac")
 
 
 def read_csv(path):
@@ -48,8 +55,9 @@ def collect(algo, env_id, steps, seed=0):
 
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
-def test_restored_state_reproduces_the_stored_next_observation_exactly(algo, env_id):
+def test_restored_state_reproduces_the_stored_next_observation_exactly(td3, env_id):
     # Hopper terminates within ~20-40 random steps, so 300 steps cover many resets and episode starts
+    algo = td3
     env, rb = collect(algo, env_id, 300)
     sim = gym.make(env_id).unwrapped
     for i in range(len(rb)):
@@ -73,7 +81,8 @@ class ConstantReward:
         return np.array([self.t], dtype=np.float64), 2.0, self.t >= self.length, False, {}
 
 
-def test_mc_return_matches_hand_computation_and_batches_the_policy(algo):
+def test_mc_return_matches_hand_computation_and_batches_the_policy(td3):
+    algo = td3
     gamma, horizon = 0.9, 6
     lengths = [1, 3, 6, 10]  # the last runs into the horizon
     sims = [ConstantReward(n) for n in lengths]
@@ -91,7 +100,8 @@ def test_mc_return_matches_hand_computation_and_batches_the_policy(algo):
     assert [sim.t for sim in sims] == [1, 3, 6, 6]
 
 
-def test_batched_rollout_equals_one_state_at_a_time(algo):
+def test_batched_rollout_equals_one_state_at_a_time(td3):
+    algo = td3
     env, rb = collect(algo, "Hopper-v5", 200, seed=1)
     picks = [0, 17, 60, 61, 123, 199]
 
@@ -156,6 +166,93 @@ def test_bias_meter_measures_without_touching_the_run(td3, tmp_path):
     other.close()
 
 
+class ConstantRewardEnv(gym.Env):
+    """Reward 2 per step; episode k (counted over resets with seed k) terminates after LENGTHS[k] steps."""
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    LENGTHS = {0: 1, 1: 3, 2: 6, 3: 10}
+
+    def reset(self, seed=None, options=None):
+        self.length, self.t = self.LENGTHS[seed], 0
+        return np.array([0.0]), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([float(self.t)]), 2.0, self.t >= self.length, False, {}
+
+
+def test_soft_returns_to_go_by_hand(sac):
+    # G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}), G_last = r_last
+    rewards, log_probs, alpha, gamma = [1.0, 2.0, 3.0], [-0.5, 0.25, 1.0], 0.2, 0.9
+    g2 = 3.0
+    g1 = 2.0 + gamma * (g2 - alpha * 1.0)
+    g0 = 1.0 + gamma * (g1 - alpha * 0.25)
+    np.testing.assert_allclose(sac.soft_returns_to_go(rewards, log_probs, alpha, gamma), [g0, g1, g2], rtol=1e-12)
+    # without the entropy bonus it is the plain discounted return-to-go
+    np.testing.assert_allclose(sac.soft_returns_to_go([2.0] * 4, [7.0] * 4, 0.0, 0.5), [3.75, 3.5, 3.0, 2.0])
+
+
+def test_episode_rollouts_keep_the_first_steps_and_batch_the_policy(sac):
+    envs = [ConstantRewardEnv() for _ in range(4)]
+    batch_sizes = []
+
+    def policy(obs, noise):
+        batch_sizes.append(len(obs))
+        return noise.clamp(-1, 1), torch.full((len(obs),), -0.5)
+
+    gens = [torch.Generator().manual_seed(i) for i in range(4)]
+    obs, actions, rewards, log_probs = sac.episode_rollouts(envs, policy, [0, 1, 2, 3], gens, keep=4, max_steps=8,
+                                                            device="cpu")
+    assert [len(r) for r in rewards] == [1, 3, 6, 8]  # terminated, or cut at max_steps
+    assert [len(o) for o in obs] == [1, 3, 4, 4] and [len(a) for a in actions] == [1, 3, 4, 4]
+    assert [o[-1][0] for o in obs] == [0.0, 2.0, 3.0, 3.0]  # each kept obs is the one its action was taken at
+    assert batch_sizes == [4, 3, 3, 2, 2, 2, 1, 1]  # one policy call per step, for every episode still running
+    assert rewards[1] == [2.0] * 3 and log_probs[1] == [-0.5] * 3
+
+
+def test_sac_batched_episodes_equal_one_at_a_time(sac):
+    def policy(obs, noise):  # elementwise, so batching cannot change its output
+        return torch.tanh(obs[:, 2:5] * 3.0 + noise), noise.sum(dim=1)
+
+    def run(seeds):
+        envs = [gym.make("Hopper-v5") for _ in seeds]
+        gens = [torch.Generator().manual_seed(s) for s in seeds]
+        return sac.episode_rollouts(envs, policy, seeds, gens, keep=350, max_steps=400, device="cpu")
+
+    seeds = [3, 4, 5, 6]
+    batched = run(seeds)
+    for j, seed in enumerate(seeds):
+        single = run([seed])
+        for part_batched, part_single in zip(batched, single):
+            np.testing.assert_array_equal(np.array(part_batched[j]), np.array(part_single[0]))
+    assert len({len(r) for r in batched[2]}) > 1  # the episodes end at different steps
+
+
+def test_sac_bias_meter_measures_without_touching_the_run(sac, tmp_path):
+    torch.manual_seed(0)
+    actor = sac.Actor(11, 3, -np.ones(3, dtype=np.float32), np.ones(3, dtype=np.float32))
+    qf = sac.CriticEnsemble(3, 11, 3)
+    meter = sac.BiasMeter("Hopper-v5", 40, 0.99, seed=5, path=tmp_path / "bias.csv")
+    saved = meter.state_dict()
+    torch_state, np_state = torch.get_rng_state(), np.random.get_state()
+    q, returns = meter.measure(actor, qf, 0.3)
+    assert q.shape == returns.shape == (40,) and np.isfinite(q).all() and np.isfinite(returns).all()
+    assert torch.equal(torch.get_rng_state(), torch_state)
+    assert all(np.array_equal(a, b) for a, b in zip(np.random.get_state(), np_state))
+    # the next measurement continues the generator; a meter loaded with the saved state repeats this one
+    assert not np.array_equal(meter.measure(actor, qf, 0.3)[1], returns)
+    other = sac.BiasMeter("Hopper-v5", 40, 0.99, seed=99, path=tmp_path / "other.csv")
+    other.load_state_dict(saved)
+    q2, returns2 = other.measure(actor, qf, 0.3)
+    np.testing.assert_array_equal(returns2, returns)
+    np.testing.assert_array_equal(q2, q)
+    # the entropy bonus enters the returns: alpha 0 gives other numbers from the same episodes
+    other.load_state_dict(saved)
+    assert not np.allclose(other.measure(actor, qf, 0.0)[1], returns)
+    meter.close()
+    other.close()
+
+
 @settings(max_examples=25, deadline=None)
 @given(capacity=st.integers(2, 12), batch=st.integers(1, 8), steps=st.integers(1, 60),
        tracked=st.lists(st.integers(0, 11), min_size=1, max_size=4), seed=st.integers(0, 2**16))
@@ -212,6 +309,8 @@ BAD_INSTRUMENT_FLAGS = [
 @pytest.mark.parametrize("extra,needle", BAD_INSTRUMENT_FLAGS, ids=[" ".join(b[0]) for b in BAD_INSTRUMENT_FLAGS])
 def test_bad_instrument_flags_fail_in_one_line_before_any_run_folder(algo, tiny_args, extra, needle, tmp_path,
                                                                        monkeypatch):
+    if needle == "MuJoCo" and algo.__name__ == "aeq_sac":
+        pytest.skip("SAC's setting rolls out fresh episodes: it restores no simulator state, so any env will do")
     monkeypatch.chdir(tmp_path)
     message = run_main(algo, tiny_args + extra, monkeypatch)
     assert message.startswith("error: ") and needle in message and "\n" not in message, message
