@@ -451,8 +451,9 @@ def evaluate(actor, env, episodes, device):
 
 
 def soft_returns_to_go(rewards, log_probs, alpha, gamma):
-    """REDQ's Monte-Carlo soft Q of each step of one episode: G_t = r_t + gamma (G_{t+1} - alpha log pi(a_{t+1}|s_{t+1})),
-    G_T = r_T at the episode's last step (no bootstrap, as REDQ, also when the episode was cut at its step limit)."""
+    """REDQ's Monte-Carlo soft Q of each step of one episode,
+    G_t = r_t + gamma (G_{t+1} - alpha log pi(a_{t+1}|s_{t+1})), and G_T = r_T at its last step (no bootstrap, as
+    REDQ, also when the episode was cut at its step limit)."""
     returns = np.empty(len(rewards))
     following = 0.0
     for t in range(len(rewards) - 1, -1, -1):

@@ -1,6 +1,6 @@
 """The cost of one bias measurement (aeq_td3.BiasMeter) against the training between two measurements.
 
-    python benchmarks/bias_cost.py                  # the paper's size, M = 1000 states, horizon 1000: ~10 min on 2 cores
+    python benchmarks/bias_cost.py      # the paper's size, M = 1000 states, horizon 1000: ~10 min on 2 cores
     python benchmarks/bias_cost.py --states 8 --horizon 10 --train-steps 5 --rounds 1   # smoke run
 
 HalfCheetah-v5 never terminates, so every rollout runs the whole horizon: the most a measurement can cost.
@@ -24,7 +24,7 @@ from benchmarks.speed import ENV_ID, Runner, interleaved, machine  # noqa: E402
 
 
 def measured_buffer(num, seed):
-    """`num` random-action HalfCheetah transitions with their simulator states, as a run with --bias-eval-frequency."""
+    """`num` random-action HalfCheetah transitions with their simulator states, as --bias-eval-frequency stores."""
     env = aeq_td3.make_env(ENV_ID, seed)()
     rb = aeq_td3.ReplayBuffer(num, *env.observation_space.shape, *env.action_space.shape,
                               sim_state_dim=aeq_td3.sim_state_size(env))
