@@ -6,7 +6,7 @@
 HalfCheetah-v5 never terminates, so every rollout runs the whole horizon: the most a measurement can cost.
 One measurement and one chunk of AEQ-TD3 learning-phase steps (benchmarks/speed.py's Runner) alternate in
 interleaved rounds; the fraction reported is the median measurement's seconds over the seconds that
---frequency training steps take at the median training rate.
+--frequency training steps take at the median training rate, by the wall clock and by this process's CPU time.
 """
 import argparse
 import json
@@ -60,27 +60,34 @@ def main(argv=None):
         setup_s = time.perf_counter() - start
         runner.run(args.train_steps)  # warm-up
 
-        def measure():
-            start = time.perf_counter()
-            meter.measure(runner.agent.actor, runner.agent.qf, rb)
+        def timed(fn):
+            """fn's wall-clock and CPU (this process) seconds: on a shared machine the wall clock also counts
+            other jobs' time slices, the CPU time only this work."""
+            wall, cpu = time.perf_counter(), time.process_time()
+            fn()
             if device.type == "cuda":
                 torch.cuda.synchronize()
-            return time.perf_counter() - start
+            return time.perf_counter() - wall, time.process_time() - cpu
 
-        measure_s, sps = interleaved([measure, lambda: runner.run(args.train_steps)], args.rounds, warmup=0)
+        measurement = lambda: timed(lambda: meter.measure(runner.agent.actor, runner.agent.qf, rb))  # noqa: E731
+        training = lambda: timed(lambda: runner.run(args.train_steps))  # noqa: E731
+        measured, trained = interleaved([measurement, training], args.rounds, warmup=0)
         meter.close()
-    measure_s, sps = statistics.median(measure_s), statistics.median(sps)
-    train_s = args.frequency / sps
     result = {"machine": machine(), "device": str(device), "env": ENV_ID, "states": args.states,
-              "horizon": args.horizon, "num_q": args.num_q, "meter_setup_s": setup_s, "measure_s": measure_s,
-              "measure_env_steps_per_s": args.states * args.horizon / measure_s, "train_sps": sps,
-              "frequency": args.frequency, "train_s_between": train_s, "fraction": measure_s / train_s}
-    print(f"{result['machine']}, device {device}")
-    print(f"BiasMeter({ENV_ID}, M={args.states}, horizon {args.horizon}): made in {setup_s:.1f} s; one measurement "
-          f"{measure_s:.1f} s ({result['measure_env_steps_per_s']:.0f} simulator steps/s)")
-    print(f"AEQ-TD3 N={args.num_q} training: {sps:.1f} steps/s, so {args.frequency} steps take {train_s:.0f} s")
-    print(f"measurement / training between two measurements: {result['fraction']:.3f} "
-          f"(median of {args.rounds} interleaved rounds)")
+              "horizon": args.horizon, "num_q": args.num_q, "frequency": args.frequency, "meter_setup_s": setup_s}
+    for k, clock in enumerate(("wall", "cpu")):
+        measure_s = statistics.median(m[k] for m in measured)
+        train_s = statistics.median(t[k] for t in trained) / args.train_steps * args.frequency
+        result[clock] = {"measure_s": measure_s, "measure_env_steps_per_s": args.states * args.horizon / measure_s,
+                         "train_sps": args.frequency / train_s, "train_s_between": train_s,
+                         "fraction": measure_s / train_s}
+    print(f"{result['machine']}, device {device}; BiasMeter({ENV_ID}, M={args.states}, horizon {args.horizon}) made "
+          f"in {setup_s:.1f} s; AEQ-TD3 N={args.num_q}; median of {args.rounds} interleaved rounds")
+    for clock in ("wall", "cpu"):
+        r = result[clock]
+        print(f"{clock:>4} clock: one measurement {r['measure_s']:.1f} s ({r['measure_env_steps_per_s']:.0f} simulator "
+              f"steps/s); training {r['train_sps']:.1f} steps/s, so {args.frequency} steps take "
+              f"{r['train_s_between']:.0f} s; measurement / training between two: {r['fraction']:.3f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

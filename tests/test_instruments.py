@@ -370,6 +370,8 @@ def test_bias_cost_benchmark_runs(tmp_path):
 
     result = main(["--states", "4", "--horizon", "5", "--train-steps", "3", "--rounds", "1", "--prefill", "300",
                    "--num-q", "2", "--threads", "1", "--json", str(tmp_path / "cost.json")])
-    assert result["states"] == 4 and result["measure_s"] > 0 and result["train_sps"] > 0
-    assert result["fraction"] == pytest.approx(result["measure_s"] / (result["frequency"] / result["train_sps"]))
+    for clock in ("wall", "cpu"):
+        r = result[clock]
+        assert r["measure_s"] > 0 and r["train_sps"] > 0
+        assert r["fraction"] == pytest.approx(r["measure_s"] / (result["frequency"] / r["train_sps"]))
     assert (tmp_path / "cost.json").exists()
