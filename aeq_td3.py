@@ -527,8 +527,8 @@ class BiasMeter:
         q = qf(obs, actor(obs)).mean(dim=1).double().cpu().numpy()
         return q, discounted_returns(self.sims, actor, obs, self.gamma, self.horizon)
 
-    def record(self, global_step, actor, qf, rb, writer):
-        stats = bias_statistics(*self.measure(actor, qf, rb))
+    def record(self, global_step, agent, rb, writer):
+        stats = bias_statistics(*self.measure(agent.actor, agent.qf, rb))
         self.log.write([[global_step, *stats.values()]])
         for name, value in stats.items():
             writer.add_scalar(f"bias/{name}", value, global_step)
@@ -697,7 +697,7 @@ def train(args: Args):
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
             if bias_meter is not None and (global_step + 1) % args.bias_eval_frequency == 0:
                 stop_if_diverged(nonfinite, global_step, run_dir)  # a NaN actor would drive the simulators
-                bias_meter.record(global_step + 1, agent.actor, agent.qf, rb, writer)
+                bias_meter.record(global_step + 1, agent, rb, writer)
             if tracker is not None and (global_step + 1) % args.track_frequency == 0:
                 tracker.record(global_step + 1, rb)
 

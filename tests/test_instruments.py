@@ -325,9 +325,10 @@ INSTRUMENTS = ["--bias-eval-frequency", "100", "--bias-eval-states", "16", "--tr
 def instrumented(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
     """The tiny run with and without every instrument, in parallel."""
     cwds = {k: tmp_path_factory.mktemp(k) for k in ("plain", "measured")}
+    base = tiny_args + (["--utd-ratio", "2"] if script_name == "aeq_sac" else [])  # SAC's 20 updates a step are slow
     with ThreadPoolExecutor(2) as pool:
-        futures = {k: pool.submit(run_script, script_name, tiny_args + (INSTRUMENTS if k == "measured" else []),
-                                  cwds[k]) for k in cwds}
+        futures = {k: pool.submit(run_script, script_name, base + (INSTRUMENTS if k == "measured" else []), cwds[k])
+                   for k in cwds}
         procs = {k: f.result() for k, f in futures.items()}
     for k, proc in procs.items():
         assert proc.returncode == 0, f"{k} run failed:\n{proc.stdout}\n{proc.stderr}"
