@@ -106,6 +106,20 @@ def test_run_folder_records_script_and_args(runs, script_name, tiny_args):
     assert saved["args"]["total_timesteps"] == arg_value(tiny_args, "--total-timesteps")
 
 
+# each script's own scalars: SAC's entropy coefficient, its loss and the policy's entropy
+SCRIPT_SCALARS = {"aeq_td3": ["losses/actor_loss", "losses/qf_loss", "charts/SPS"],
+                  "aeq_sac": ["losses/actor_loss", "losses/qf_loss", "charts/SPS", "losses/alpha",
+                              "losses/alpha_loss", "charts/policy_entropy"]}
+
+
+def test_smoke_run_logs_the_scripts_own_scalars(runs, script_name):
+    logged = scalars(runs["a"][1])
+    for tag in SCRIPT_SCALARS[script_name]:
+        assert logged.get(tag) and all(math.isfinite(v) for _, v in logged[tag]), tag
+    if script_name == "aeq_sac":
+        assert all(v > 0 for _, v in logged["losses/alpha"])
+
+
 def test_same_seed_reproduces_and_other_seed_differs(runs):
     a, b, c = ((runs[k][1] / "evaluations.csv").read_bytes() for k in "abc")
     assert a == b
