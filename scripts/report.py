@@ -107,7 +107,7 @@ def run_identity(folder):
     parts = folder.name.split("__")
     if len(parts) == 4:
         return parts[0], parts[1], int(parts[2]) if parts[2].isdigit() else None, None, None
-    warn(f"{folder}: no args.json and not named {{env_id}}__{{exp_name}}__{{seed}}__{{time}}: skipped")
+    warn(f"{folder}: no readable args.json and not named {{env_id}}__{{exp_name}}__{{seed}}__{{time}}: skipped")
     return None
 
 
@@ -162,7 +162,8 @@ def load_runs(runs_dir, optional=False):
             continue
         evaluations = read_csv(folder / "evaluations.csv", EVALUATION_COLUMNS)
         if evaluations is None or len(evaluations["global_step"]) == 0:
-            warn(f"{folder}: no evaluations yet: skipped")
+            warn(f"{folder}: " + ("evaluations.csv unusable: skipped" if evaluations is None else
+                                  "no evaluations yet: skipped"))
             continue
         run = Run(folder, env_id, exp_name, seed, total_timesteps, evaluations["global_step"],
                   evaluations["return_mean"], False)
