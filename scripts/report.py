@@ -112,8 +112,9 @@ def run_identity(folder):
 
 
 def is_finished(folder, last_step, total_timesteps, eval_frequency):
+    # final.json marks a finished run; an old folder without args.json does not say how long it was meant to run
     if (folder / "final.json").exists() or total_timesteps is None:
-        return True  # an old folder without args.json: nothing says how long it was meant to run
+        return True
     if eval_frequency:  # the last evaluation is at the last multiple of eval_frequency <= total_timesteps
         return last_step + eval_frequency > total_timesteps
     return last_step >= total_timesteps
