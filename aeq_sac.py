@@ -466,7 +466,7 @@ def train(args: Args):
 
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(f"{run_dir}/args.json", "w") as f:  # what scripts/summarize_runs.py (and a resume) read back
+    with open(f"{run_dir}/args.json", "w") as f:  # what scripts/report.py (and a resume) read back
         json.dump({"script": SCRIPT, "args": asdict(args)}, f, indent=1)
     eval_file = open(f"{run_dir}/evaluations.csv", "w", newline="")
     eval_csv = csv.writer(eval_file)
