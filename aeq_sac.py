@@ -603,8 +603,9 @@ class FamiliarityTracker:
 
     A row per filled tracked slot: `transition` is the add number of the transition now in it (index +
     k * capacity), so a slot refilled after eviction shows a new value and its count restarts from 0.
-    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max; it is left empty while count is 0:
-    F is only defined at a draw, and a 0 there would read as "drawn once". Reading it changes nothing.
+    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max, and 0 while count is 0: the first
+    draw gives F = 0 whatever c_max is (Fig. 4's curves start there), and `count` tells "never drawn" from
+    "drawn once". Reading it changes nothing.
     """
 
     def __init__(self, indices, path):
@@ -613,7 +614,7 @@ class FamiliarityTracker:
 
     def record(self, global_step, rb):
         added, counts, c_max = rb.slots(self.indices)
-        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else ""]
+        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else 0.0]
                         for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
 
     def close(self):

@@ -4,9 +4,11 @@ Shared checks (bias statistics, tracking, flags, the instrumented run) run over 
 The bias settings differ: TD3's restores replayed states in simulators (the `td3` fixture), SAC's (REDQ's)
 rolls out fresh episodes (the `sac` fixture).
 """
-import importlib
 import csv
+import importlib
+import importlib.util
 import sys
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
@@ -258,17 +260,19 @@ def test_sac_bias_meter_measures_without_touching_the_run(sac, tmp_path):
        tracked=st.lists(st.integers(0, 11), min_size=1, max_size=4), seed=st.integers(0, 2**16))
 def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_factory, capacity, batch, steps,
                                                                  tracked, seed):
-    """Whatever the sizes: per (slot, transition) the count never falls, F is (count - 1) / c_max (empty at 0),
+    """Whatever the sizes: per (slot, transition) the count never falls, F is (count - 1) / c_max (0 at count 0),
     a slot's transition is index + k * capacity, and a refilled slot starts a new transition."""
     tracked = [i % capacity for i in tracked]
     path = tmp_path_factory.mktemp("track") / "familiarity.csv"
     torch.manual_seed(seed)
     rb = algo.ReplayBuffer(capacity, 1, 1)
     tracker = algo.FamiliarityTracker(tracked, path)
+    c_max = {}
     for t in range(steps):
         rb.add(np.array([t]), np.array([0.0]), 0.0, np.array([t + 1]), False)
         rb.sample(batch)
         tracker.record(t + 1, rb)
+        c_max[t + 1] = int(rb.max_count)
     tracker.close()
     header, rows = read_csv(path)
     assert header == list(algo.FAMILIARITY_COLUMNS)
@@ -282,8 +286,8 @@ def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_f
         elif index in last:
             assert transition > last[index][0]  # refilled: a new transition
         last[index] = (transition, count)
-        assert (familiarity == "") == (count == 0)
-        assert familiarity == "" or 0 <= float(familiarity) < 1
+        assert float(familiarity) == pytest.approx((count - 1) / c_max[step] if count else 0.0)
+        assert 0 <= float(familiarity) < 1
     # every tracked slot appears from the step its first transition was stored
     assert {int(r[1]) for r in rows} == {i for i in tracked if i < steps}
 
@@ -376,3 +380,14 @@ def test_bias_cost_benchmark_runs(tmp_path):
         assert r["measure_s"] > 0 and r["train_sps"] > 0
         assert r["fraction"] == pytest.approx(r["measure_s"] / (result["frequency"] / r["train_sps"]))
     assert (tmp_path / "cost.json").exists()
+
+
+def test_report_plots_the_instruments(instrumented, tmp_path, capsys):
+    path = Path(__file__).resolve().parent.parent / "scripts" / "report.py"
+    spec = importlib.util.spec_from_file_location("report", path)
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    report.main([str(instrumented["measured"].parent), "--out", str(tmp_path / "report")])
+    assert (tmp_path / "report" / "bias.png").stat().st_size > 0
+    assert (tmp_path / "report" / "familiarity.png").stat().st_size > 0
+    assert "warning" not in capsys.readouterr().err  # every row of bias.csv and familiarity.csv was read
