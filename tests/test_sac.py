@@ -199,7 +199,7 @@ def test_policy_loss_is_alpha_log_prob_minus_the_mean_of_all_critics():
     grads = capture_step_grads(agent.actor_optimizer, list(agent.actor.parameters()))
     torch.manual_seed(9)
     stats = agent.update_actor_and_alpha(data)
-    assert float(stats["losses/actor_loss"]) == pytest.approx(float(expected), rel=1e-5)
+    assert float(stats["losses/actor_loss"]) == pytest.approx(float(expected.detach()), rel=1e-5)
     for g, p in zip(grads[0], actor_ref.parameters()):
         torch.testing.assert_close(g, p.grad, rtol=1e-4, atol=1e-6)
     for p, p0 in zip(agent.qf.parameters(), critics_before):
