@@ -2,13 +2,16 @@
 # ensemble mean penalised by the critics' standard deviation, scaled by how familiar the replayed transition is
 # (Gong et al., IJCAI-23, Eq. 11 with SAC's entropy term). REDQ, SAC and SAC20 run from this file too.
 import csv
+import io
 import json
 import math
 import os
+import pickle
 import random
+import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal, NamedTuple
 
 import gymnasium as gym
@@ -87,11 +90,20 @@ class Args:
     eval_episodes: int = 10
     """the number of episodes of each evaluation"""
 
+    # Long runs
+    checkpoint_frequency: int = 0
+    """write `runs/{run_name}/checkpoint.pt` every this many environment steps and at the end (0: never)"""
+    resume: str | None = None
+    """continue the run in this folder from its checkpoint (flags must match its args.json; --total-timesteps may grow)"""
+
 
 SCRIPT = "aeq_sac"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 MAX_SEED = 2**32 - 1 - 100
+CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.json marks a finished run
+EXIT_REQUEUE = 75  # EX_TEMPFAIL: stopped by SIGTERM after writing a checkpoint; --resume continues the run
+EXIT_SIGTERM = 143  # 128 + SIGTERM: stopped by SIGTERM without a checkpoint (--checkpoint-frequency 0)
 # REDQ's (from MBPO) target entropies; any other task gets -dim(A)
 TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # REDQ's clamp of the policy's log standard deviation
@@ -111,7 +123,7 @@ def check_args(args: Args) -> None:
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("alpha", "learning_starts"):
+    for name in ("alpha", "learning_starts", "checkpoint_frequency"):
         if getattr(args, name) < 0:
             raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
@@ -138,6 +150,8 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--alpha {args.alpha} is tuned away by autotuning: add --no-autotune to fix alpha")
     if not args.autotune and args.target_entropy is not None:
         raise UsageError("--target-entropy only matters with autotuning: drop --no-autotune or --target-entropy")
+    if args.capture_video and args.checkpoint_frequency > 0:  # a resumed RecordVideo would restart its episode count
+        raise UsageError("--capture-video cannot be checkpointed: drop it or --checkpoint-frequency")
 
 
 def make_env(env_id, seed, capture_video=False, run_name=None):
@@ -150,9 +164,58 @@ def make_env(env_id, seed, capture_video=False, run_name=None):
             env = gym.make(env_id)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         env.action_space.seed(seed)
-        return env
+        return EpisodeRecorder(env)
 
     return thunk
+
+
+def rng_state(generator: np.random.Generator):
+    return generator.bit_generator.state  # a dict of str and int: loads with torch.load(weights_only=True)
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Records what rebuilds the env's state exactly: the RNG state its last reset drew from, and the actions since.
+
+    A MuJoCo env inside an episode holds more than qpos/qvel (time, the solver's warmstart, TimeLimit's and
+    RecordEpisodeStatistics' counters); replaying the episode from the same reset rebuilds all of it, for any
+    env whose reset depends only on its RNG and whose steps are deterministic (Gymnasium's MuJoCo tasks).
+    """
+
+    def reset(self, *, seed=None, options=None):  # the scripts pass no options, so none are recorded
+        self._reset_seed = seed
+        self._reset_rng = None if seed is not None else rng_state(self.unwrapped.np_random)
+        self._actions, self._done = [], False
+        self._obs, info = self.env.reset(seed=seed, options=options)
+        return self._obs, info
+
+    def step(self, action):
+        self._actions.append(np.array(action, copy=True))
+        self._obs, reward, terminated, truncated, info = self.env.step(action)
+        self._done = terminated or truncated
+        return self._obs, reward, terminated, truncated, info
+
+    def state_dict(self):
+        if self._done:  # the next reset draws from the RNG as it is now: nothing to replay
+            replay = {"seed": None, "rng": rng_state(self.unwrapped.np_random), "actions": None, "obs": None}
+        else:
+            replay = {"seed": self._reset_seed, "rng": self._reset_rng,
+                      "actions": torch.as_tensor(np.array(self._actions)), "obs": torch.as_tensor(self._obs)}
+        return {**replay, "action_space_rng": rng_state(self.action_space.np_random)}
+
+    def load_state_dict(self, state):
+        if state["seed"] is None:
+            self.unwrapped.np_random.bit_generator.state = state["rng"]
+        if state["actions"] is None:
+            self._done = True
+        else:
+            self.reset(seed=state["seed"])
+            for action in state["actions"]:
+                self.step(action.numpy())
+            if not np.array_equal(self._obs, state["obs"].numpy()):
+                raise UsageError(f"{self.spec.id if self.spec else self.unwrapped} did not replay to its saved state: "
+                                 "resuming needs an env whose reset depends only on its RNG and whose steps are "
+                                 "deterministic")
+        self.action_space.np_random.bit_generator.state = state["action_space_rng"]
 
 
 class Actor(nn.Module):
@@ -280,6 +343,21 @@ class ReplayBuffer:
         obs, actions, rewards, next_obs, dones = self.storage[idx].split(self.fields, dim=1)
         return Batch(obs, actions, rewards.squeeze(1), next_obs, dones.squeeze(1), familiarity, idx)
 
+    def state_dict(self):
+        # only the filled rows (copied: torch.save of a slice would write the whole storage)
+        return {"rows": self.storage[: self.size].to("cpu", copy=True),
+                "counts": self.counts[: self.size].to("cpu", copy=True),
+                "max_count": self.max_count.to("cpu", copy=True), "ptr": self.ptr, "size": self.size}
+
+    def load_state_dict(self, state):
+        size = state["size"]
+        if size > self.capacity or state["rows"].shape != (size, self.storage.shape[1]):
+            raise ValueError(f"a buffer of {tuple(state['rows'].shape)} rows does not fit {tuple(self.storage.shape)}")
+        self.storage[:size] = state["rows"]  # in place: obs, actions, ... are views of storage
+        self.counts[:size] = state["counts"]
+        self.max_count = state["max_count"].to(self.device)
+        self.ptr, self.size = state["ptr"], size
+
 
 def ensemble_target(next_q, familiarity, mode, beta_b, beta_s, num_min=2):
     """The bracket of Eq. 11 for each row: the ensemble's value of s', before reward, discount and done.
@@ -331,6 +409,23 @@ class AEQSAC:
     @property
     def alpha(self):
         return self.log_alpha.detach().exp()
+
+    STATE = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer")
+
+    def state_dict(self):
+        state = {name: getattr(self, name).state_dict() for name in self.STATE}
+        state["log_alpha"] = self.log_alpha.detach().clone()
+        if self.alpha_optimizer is not None:
+            state["alpha_optimizer"] = self.alpha_optimizer.state_dict()
+        return state
+
+    def load_state_dict(self, state):
+        for name in self.STATE:
+            getattr(self, name).load_state_dict(state[name])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])  # in place: alpha_optimizer holds this tensor
+        if self.alpha_optimizer is not None:
+            self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
 
     def update_critics(self, data: Batch):
         args = self.args
@@ -428,10 +523,172 @@ def stop_if_diverged(nonfinite, global_step, run_dir):
                                f"(the logs so far are in {run_dir})")
 
 
+class Preempted(Exception):
+    """SIGTERM (what Slurm sends before a preemption or at the time limit) stopped the run after a whole step."""
+
+    def __init__(self, step, run_dir, checkpointed):
+        self.exit_code = EXIT_REQUEUE if checkpointed else EXIT_SIGTERM
+        super().__init__(f"preempted (SIGTERM) after step {step}: checkpoint written; continue with --resume {run_dir}"
+                         if checkpointed else f"terminated (SIGTERM) after step {step}, no checkpoint "
+                         f"(--checkpoint-frequency 0); the logs and evaluations.csv written so far are kept")
+
+
+class Sigterm:
+    """Set by the SIGTERM handler main() installs; the training loop stops after the step it is in."""
+    received = False
+
+    @classmethod
+    def handle(cls, signum, frame):
+        cls.received = True
+
+
+def checkpoint_due(step, args):
+    k = args.checkpoint_frequency
+    return k > 0 and (step % k == 0 or step == args.total_timesteps or Sigterm.received)
+
+
+def write_atomically(path, write):
+    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a crash
+    finally:
+        os.close(dir_fd)
+
+
+def write_json(path, obj):
+    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+
+
+def global_rng_state():
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"]["key"] = np_state["state"]["key"].tolist()  # plain ints, for torch.load(weights_only=True)
+    return {"python": random.getstate(), "numpy": np_state, "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_global_rng_state(state):
+    random.setstate(state["python"])
+    np_state = state["numpy"]
+    np.random.set_state({**np_state, "state": {**np_state["state"],
+                                               "key": np.array(np_state["state"]["key"], dtype=np.uint32)}})
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def training_state(global_step, args, components, loop):
+    """Everything the rest of the run depends on, as tensors and plain types: every component's state_dict()
+    (agent, buffer, envs), the training loop's own variables and every global RNG."""
+    return {"script": SCRIPT, "global_step": global_step, "args": asdict(args), "torch_threads": torch.get_num_threads(),
+            "rng": global_rng_state(), "loop": loop, **{name: obj.state_dict() for name, obj in components.items()}}
+
+
+def save_checkpoint(path, state):
+    write_atomically(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(run_dir, args):
+    """The run's checkpoint, refused if another script wrote it or it was made with other flags."""
+    path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.isfile(path):
+        raise UsageError(f"--resume {run_dir}: no {CHECKPOINT} there (the run had --checkpoint-frequency 0, "
+                         "or stopped before its first checkpoint)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as e:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        other = ckpt.get("script") if isinstance(ckpt, dict) else None
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {SCRIPT}")
+    same = {f.name for f in fields(Args)} - {"total_timesteps", "resume"}
+    changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
+    if changed:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was made with other values of {', '.join(changed)} "
+                         "than its args.json")
+    if ckpt["global_step"] > args.total_timesteps:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} is at step {ckpt['global_step']}, beyond "
+                         f"--total-timesteps {args.total_timesteps}")
+    return ckpt
+
+
+def restore_training_state(ckpt, components, device):
+    """Loads `ckpt` into the components (the envs replay to where they were); returns (global step, loop variables)."""
+    for name, obj in components.items():
+        obj.load_state_dict(ckpt[name])
+    set_global_rng_state(ckpt["rng"])  # last: nothing after it may draw
+    if ckpt["torch_threads"] != torch.get_num_threads():
+        print(f"warning: the run used {ckpt['torch_threads']} torch threads and resumes with "
+              f"{torch.get_num_threads()}: on the CPU it will not match an uninterrupted run", file=sys.stderr)
+    loop = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in ckpt["loop"].items()}
+    return ckpt["global_step"], loop
+
+
+def resume_args(args: Args, argv) -> Args:
+    """The resumed run's Args: its args.json under the command line's flags, refused where they contradict it
+    (only --total-timesteps may change, and only grow; --run-name may be given if it names the folder)."""
+    run_dir = args.resume
+    path = os.path.join(run_dir, "args.json")
+    if not os.path.isfile(path):
+        raise UsageError(f"--resume {run_dir}: no args.json there (not a run folder)")
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("script") != SCRIPT:
+        raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {SCRIPT}")
+    try:
+        saved_args = Args(**saved["args"])
+    except TypeError as e:
+        raise UsageError(f"--resume {run_dir}: its args.json does not fit {SCRIPT}'s flags ({e})") from None
+    given = tyro.cli(Args, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
+    for f in fields(Args):
+        old, new = getattr(saved_args, f.name), getattr(given, f.name)
+        if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
+            continue
+        if f.name == "run_name" and new == os.path.basename(os.path.normpath(run_dir)):
+            given.run_name = old
+            continue
+        raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
+                         "keeps its flags, except --total-timesteps, which may grow")
+    return given
+
+
+def open_evaluations(run_dir, rows):
+    """evaluations.csv holding the header and `rows` (a resumed run drops the rows after its checkpoint), for appending."""
+    path, text = f"{run_dir}/evaluations.csv", io.StringIO()
+    csv.writer(text).writerows([["global_step", "return_mean", "return_std", "length_mean"], *rows])
+    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
+    eval_file = open(path, "a", newline="")
+    return eval_file, csv.writer(eval_file)
+
+
+def resume_tensorboard(run_dir, step, evaluations):
+    """A writer that hides what the interrupted run logged from `step` on (it is recomputed). The evaluation at
+    `step` came before the checkpoint, but purge_step hides it too, so it is logged again."""
+    writer = SummaryWriter(run_dir, purge_step=step)
+    if evaluations and evaluations[-1][0] == step:
+        writer.add_scalar("eval/return_mean", evaluations[-1][1], step)
+    return writer
+
+
+def remove_if_present(*paths):
+    for path in paths:
+        if os.path.exists(path):
+            os.remove(path)
+
+
 def train(args: Args):
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = f"runs/{run_name}"
-    if os.path.exists(run_dir):  # never write into another run's logs
+    run_dir, ckpt = f"runs/{run_name}", None
+    if args.resume is not None:
+        run_dir, run_name = args.resume, os.path.basename(os.path.normpath(args.resume))
+        ckpt = load_checkpoint(run_dir, args)
+    elif os.path.exists(run_dir):  # never write into another run's logs
         raise UsageError(f"{run_dir} already exists: choose another --run-name" if args.run_name else
                          f"{run_dir} already exists: a run with this env, name and seed started this second")
     random.seed(args.seed)
@@ -463,23 +720,28 @@ def train(args: Args):
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQSAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(f"{run_dir}/args.json", "w") as f:  # what scripts/summarize_runs.py (and a resume) read back
-        json.dump({"script": SCRIPT, "args": asdict(args)}, f, indent=1)
-    eval_file = open(f"{run_dir}/evaluations.csv", "w", newline="")
-    eval_csv = csv.writer(eval_file)
-    eval_csv.writerow(["global_step", "return_mean", "return_std", "length_mean"])
-    eval_file.flush()
-    eval_means = []
+    components = {"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}  # what a checkpoint saves and restores
 
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
     nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read only when logging or evaluating
-    stats = {}
-    start_time = time.time()
-    progress = tqdm(range(args.total_timesteps), disable=not sys.stdout.isatty(), mininterval=1.0)
+    stats, eval_rows, start_step, wall_time = {}, [], 0, 0.0
+    if ckpt is not None:
+        start_step, loop = restore_training_state(ckpt, components, device)
+        obs, eval_rows, nonfinite, wall_time = (loop["obs"].numpy(), loop["evaluations"], loop["nonfinite"],
+                                                loop["wall_time_s"])
+        remove_if_present(f"{run_dir}/{FINAL}", f"{run_dir}/{CHECKPOINT}.tmp")
+        writer = resume_tensorboard(run_dir, start_step, eval_rows)
+    else:
+        writer = SummaryWriter(run_dir)
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    # what scripts/summarize_runs.py and a resume read back (a resume may have raised --total-timesteps)
+    write_json(f"{run_dir}/args.json", {"script": SCRIPT, "args": asdict(replace(args, resume=None))})
+    eval_file, eval_csv = open_evaluations(run_dir, eval_rows)
+
+    start_time = time.time() - wall_time
+    progress = tqdm(range(start_step, args.total_timesteps), initial=start_step, total=args.total_timesteps,
+                    disable=not sys.stdout.isatty(), mininterval=1.0)
     try:
         for global_step in progress:
             if global_step < args.learning_starts:
@@ -516,22 +778,32 @@ def train(args: Args):
             if (global_step + 1) % args.eval_frequency == 0:
                 stop_if_diverged(nonfinite, global_step, run_dir)  # never evaluate (and record) a diverged policy
                 returns, lengths = evaluate(agent.actor, eval_env, args.eval_episodes, device)
-                eval_csv.writerow([global_step + 1, returns.mean(), returns.std(), lengths.mean()])
+                eval_rows.append([global_step + 1, float(returns.mean()), float(returns.std()), float(lengths.mean())])
+                eval_csv.writerow(eval_rows[-1])
                 eval_file.flush()
-                eval_means.append(returns.mean())
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
+
+            if checkpoint_due(global_step + 1, args):
+                writer.flush()  # the logs up to the checkpoint are on disk before it is
+                loop = {"obs": torch.as_tensor(obs), "evaluations": eval_rows, "nonfinite": nonfinite,
+                        "wall_time_s": time.time() - start_time}
+                save_checkpoint(f"{run_dir}/{CHECKPOINT}", training_state(global_step + 1, args, components, loop))
+            if Sigterm.received:
+                raise Preempted(global_step + 1, run_dir, checkpointed=args.checkpoint_frequency > 0)
 
         stop_if_diverged(nonfinite, args.total_timesteps, run_dir)
         # the paper's score: the mean of the last 10 evaluations
-        final_score = float(np.mean(eval_means[-10:]))
+        final_score = float(np.mean([row[1] for row in eval_rows[-10:]]))
         writer.add_scalar("eval/final_score", final_score, args.total_timesteps)
-        print(f"final score (mean of the last {min(10, len(eval_means))} evaluations): {final_score:.2f}")
+        print(f"final score (mean of the last {min(10, len(eval_rows))} evaluations): {final_score:.2f}")
         if args.save_model:
             model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
             torch.save({"args": asdict(args), "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(),
                         "log_alpha": agent.log_alpha.detach().cpu()}, model_path + ".tmp")
             os.replace(model_path + ".tmp", model_path)  # never leave a half-written checkpoint
             print(f"model saved to {model_path}")
+        write_json(f"{run_dir}/{FINAL}", {"final_score": final_score, "global_step": args.total_timesteps,
+                                          "wall_time_s": time.time() - start_time})  # last: it marks the run done
         return final_score
     finally:
         progress.close()
@@ -542,12 +814,18 @@ def train(args: Args):
 
 
 def main():
+    signal.signal(signal.SIGTERM, Sigterm.handle)
     args = tyro.cli(Args)
     try:
+        if args.resume is not None:
+            args = resume_args(args, sys.argv[1:])
         check_args(args)
         train(args)
     except (UsageError, TrainingDiverged) as e:
         sys.exit(f"error: {e}")
+    except Preempted as e:
+        print(e, file=sys.stderr)
+        sys.exit(e.exit_code)
     except KeyboardInterrupt:
         sys.exit("interrupted: the logs and evaluations.csv written so far are kept")
 

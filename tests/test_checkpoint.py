@@ -2,7 +2,8 @@
 
 The contract: on the CPU, a run killed at any point after its first checkpoint and resumed writes an
 evaluations.csv byte-identical to the same run never interrupted, and the same final weights. The runs are
-tiny (TINY_ARGS, 600 Hopper steps, a checkpoint every 150) and all independent ones run at once.
+tiny (TINY_ARGS, 400 Hopper steps, learning from 50, an evaluation every 50, a checkpoint every 100) and all
+independent ones run at once.
 """
 import csv
 import json
@@ -22,7 +23,7 @@ import torch
 
 from conftest import ROOT, subprocess_env
 
-TOTAL, EVERY = 600, 150
+TOTAL, EVERY = 400, 100
 EXIT_REQUEUE, EXIT_SIGTERM = 75, 143
 
 
@@ -39,6 +40,15 @@ def with_flags(args, flags):
     for i in range(0, len(flags), 2):
         args = with_flag(args, flags[i], flags[i + 1])
     return args
+
+
+def assert_equal_tensors(a, b, where="model"):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_equal_tensors(a[k], b[k], f"{where}.{k}")
+    else:
+        assert torch.equal(a, b), where
 
 
 def csv_steps(run_dir):
@@ -70,118 +80,130 @@ def scalars(run_dir):
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-# name: (extra flags, when to signal (None: never), which signal)
-RUNS = {
-    "reference": ([], None, None),
-    "short": (["--total-timesteps", "300"], None, None),  # finishes at 300, then is extended to TOTAL
-    "kill_mid": ([], has_row(400), signal.SIGKILL),  # past the checkpoint at 300, before the one at 450
-    "kill_after_checkpoint": ([], has_checkpoint, signal.SIGKILL),  # as soon as the first checkpoint is in place
-    "term": ([], has_row(200), signal.SIGTERM),
-    "term_no_checkpoints": (["--checkpoint-frequency", "0"], has_row(200), signal.SIGTERM),
-}
+# SAC's 20 critic updates per step would make these runs 10 times slower; 2 still make several per step
+SCRIPT_ARGS = {"aeq_sac": ["--utd-ratio", "2"]}
+
+# One run interrupted three ways in turn, each time resumed with the same full command plus --resume:
+# (name, when to signal, which signal)
+CHAIN = [
+    ("kill_after_checkpoint", has_checkpoint, signal.SIGKILL),  # as soon as the first checkpoint (100) is in place
+    ("kill_mid", has_row(250), signal.SIGKILL),  # past the checkpoint at 200 (inside an episode), before 300
+    ("term", has_row(350), signal.SIGTERM),  # checkpoints the step it is in, exits 75
+]
 
 
 @pytest.fixture(scope="module")
-def base_args(tiny_args):
-    args = with_flag(tiny_args, "--total-timesteps", TOTAL)
-    return with_flag(args, "--checkpoint-frequency", EVERY) + ["--save-model"]
+def base_args(script_name, tiny_args):
+    args = with_flags(tiny_args, ["--total-timesteps", TOTAL, "--learning-starts", 50, "--eval-frequency", 50,
+                                  "--checkpoint-frequency", EVERY])
+    return args + SCRIPT_ARGS.get(script_name, []) + ["--save-model"]
+
+
+def run_until(popen_script, script_name, args, cwd, run_dir, condition, sig):
+    """Runs the script, sends `sig` as soon as condition(run_dir) holds; returns the process and what the run
+    folder held when it had stopped."""
+    proc = popen_script(script_name, args, cwd)
+    fired, deadline = False, time.monotonic() + 300
+    try:
+        while not fired and proc.poll() is None and time.monotonic() < deadline:
+            if condition(run_dir):
+                proc.send_signal(sig)
+                fired = True
+            time.sleep(0.005)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert fired, f"the run ended before its signal:\n{err}"
+    return subprocess.CompletedProcess(args, proc.returncode, out, err), {
+        "rows": csv_steps(run_dir), "csv": (run_dir / "evaluations.csv").read_bytes(),
+        "done": (run_dir / "final.json").exists(), "checkpoint": checkpoint(run_dir) if has_checkpoint(run_dir) else None}
 
 
 @pytest.fixture(scope="module")
 def runs(script_name, base_args, popen_script, run_script, tmp_path_factory):
-    """All RUNS at once, each signalled when its condition first holds; then every resumable one resumed at once
-    with the same full command plus --resume (`short` with --total-timesteps TOTAL)."""
+    """In parallel: the reference run (never interrupted); the CHAIN run; a run of 200 steps then extended to
+    TOTAL; a run without checkpoints that gets SIGTERM."""
     cwd = tmp_path_factory.mktemp("ckpt")
-    dirs = {name: cwd / "runs" / name for name in RUNS}
-    args = {name: with_flags(base_args, ["--run-name", name] + extra) for name, (extra, _, _) in RUNS.items()}
-    procs = {name: popen_script(script_name, args[name], cwd) for name in RUNS}
-    fired, at_kill = set(), {}
-    deadline = time.monotonic() + 300
-    try:
-        while time.monotonic() < deadline and any(p.poll() is None for p in procs.values()):
-            for name, (_, condition, sig) in RUNS.items():
-                if condition is not None and name not in fired and procs[name].poll() is None and condition(dirs[name]):
-                    procs[name].send_signal(sig)
-                    fired.add(name)
-            time.sleep(0.005)
-        outs = {name: p.communicate(timeout=60) for name, p in procs.items()}
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-    first = {}
-    for name, p in procs.items():
-        first[name] = subprocess.CompletedProcess(args[name], p.returncode, *outs[name])
-        at_kill[name] = {"rows": csv_steps(dirs[name]), "done": (dirs[name] / "final.json").exists(),
-                         "checkpoint": checkpoint(dirs[name]) if has_checkpoint(dirs[name]) else None}
-    for name in ("reference", "short"):
-        assert first[name].returncode == 0, first[name].stderr
-    for name, (_, condition, _) in RUNS.items():
-        if condition is not None:
-            assert name in fired, f"{name} finished before its signal: {first[name].stderr}"
+    dirs = {name: cwd / "runs" / name for name in ("reference", "chain", "short", "no_checkpoints")}
+    args = {name: with_flags(base_args, ["--run-name", name]) for name in dirs}
+    resume = {name: flags + ["--resume", f"runs/{name}"] for name, flags in args.items()}
 
-    resumable = {"kill_mid": args["kill_mid"], "kill_after_checkpoint": args["kill_after_checkpoint"],
-                 "term": args["term"], "short": with_flag(args["short"], "--total-timesteps", TOTAL)}
-    with ThreadPoolExecutor(len(resumable)) as pool:
-        futures = {name: pool.submit(run_script, script_name, flags + ["--resume", f"runs/{name}"], cwd)
-                   for name, flags in resumable.items()}
-        resumed = {name: f.result() for name, f in futures.items()}
-    for name, proc in resumed.items():
-        assert proc.returncode == 0, f"resuming {name} failed:\n{proc.stdout}\n{proc.stderr}"
+    def chain():
+        stops = {}
+        for i, (stage, condition, sig) in enumerate(CHAIN):
+            stops[stage] = run_until(popen_script, script_name, resume["chain"] if i else args["chain"], cwd,
+                                     dirs["chain"], condition, sig)
+        return stops, run_script(script_name, resume["chain"], cwd)
+
+    def short():
+        first = run_script(script_name, with_flag(args["short"], "--total-timesteps", 200), cwd)
+        return first, (dirs["short"] / "final.json").read_text(), run_script(script_name, resume["short"], cwd)
+
+    with ThreadPoolExecutor(4) as pool:
+        reference = pool.submit(run_script, script_name, args["reference"], cwd)
+        chained, extended = pool.submit(chain), pool.submit(short)
+        no_checkpoints = pool.submit(run_until, popen_script, script_name,
+                                     with_flag(args["no_checkpoints"], "--checkpoint-frequency", 0), cwd,
+                                     dirs["no_checkpoints"], has_row(100), signal.SIGTERM)
+        out = {"reference": reference.result(), "chain": chained.result(), "short": extended.result(),
+               "no_checkpoints": no_checkpoints.result()}
+    finished = [out["reference"], out["chain"][1], out["short"][0], out["short"][2]]
+    for proc in finished:
+        assert proc.returncode == 0, f"{proc.args}:\n{proc.stdout}\n{proc.stderr}"
         assert "Traceback" not in proc.stderr and "warning" not in proc.stderr, proc.stderr
-    return {"cwd": cwd, "dirs": dirs, "first": first, "at_kill": at_kill, "resumed": resumed, "args": args}
+    return {"dirs": dirs, "stops": out["chain"][0], "short": out["short"], "no_checkpoints": out["no_checkpoints"]}
 
 
-RESUMED = ["kill_mid", "kill_after_checkpoint", "term", "short"]
-
-
-@pytest.mark.parametrize("name", RESUMED)
+@pytest.mark.parametrize("name", ["chain", "short"])
 def test_resumed_run_matches_the_uninterrupted_run(runs, script_name, name):
     ref, run = runs["dirs"]["reference"], runs["dirs"][name]
     assert (run / "evaluations.csv").read_bytes() == (ref / "evaluations.csv").read_bytes()
     model = f"{script_name}.cleanrl_model"
     a, b = (torch.load(d / model, map_location="cpu", weights_only=True) for d in (ref, run))
-    for part in a:
-        if part != "args":
-            assert a[part].keys() == b[part].keys()
-            for k in a[part]:
-                assert torch.equal(a[part][k], b[part][k]), f"{part}.{k}"
+    assert_equal_tensors({k: v for k, v in a.items() if k != "args"}, {k: v for k, v in b.items() if k != "args"})
     final_ref, final_run = (json.loads((d / "final.json").read_text()) for d in (ref, run))
     assert final_run["global_step"] == TOTAL and final_run["final_score"] == final_ref["final_score"]
     assert json.loads((run / "args.json").read_text())["args"]["total_timesteps"] == TOTAL
 
 
-def test_sigkill_inside_an_episode_drops_the_rows_after_the_checkpoint(runs):
-    killed = runs["at_kill"]["kill_mid"]
-    step = killed["checkpoint"]["global_step"]
-    assert step % EVERY == 0 and killed["rows"][-1] > step  # rows past the checkpoint were written, then redone
-    assert len(killed["checkpoint"]["env"]["actions"]) > 0, "the checkpoint is at an episode boundary"
-    assert runs["first"]["kill_mid"].returncode == -signal.SIGKILL
+def test_every_interruption_left_a_prefix_of_the_uninterrupted_csv(runs):
+    ref = (runs["dirs"]["reference"] / "evaluations.csv").read_bytes()
+    for stage, (_, stop) in runs["stops"].items():
+        complete = stop["csv"][: stop["csv"].rfind(b"\n") + 1]  # a SIGKILL may cut the last row short
+        assert ref.startswith(complete), stage
 
 
 def test_sigkill_right_after_the_first_checkpoint(runs):
-    killed = runs["at_kill"]["kill_after_checkpoint"]
-    assert killed["checkpoint"]["global_step"] == EVERY
-    assert runs["first"]["kill_after_checkpoint"].returncode == -signal.SIGKILL
+    proc, stop = runs["stops"]["kill_after_checkpoint"]
+    assert proc.returncode == -signal.SIGKILL
+    assert stop["checkpoint"]["global_step"] == EVERY
+
+
+def test_sigkill_inside_an_episode_drops_the_rows_after_the_checkpoint(runs):
+    proc, stop = runs["stops"]["kill_mid"]
+    assert proc.returncode == -signal.SIGKILL
+    step = stop["checkpoint"]["global_step"]
+    assert step == 2 * EVERY and stop["rows"][-1] > step  # rows past the checkpoint were written, then redone
+    assert len(stop["checkpoint"]["env"]["actions"]) > 0, "the checkpoint is at an episode boundary"
 
 
 def test_sigterm_checkpoints_the_current_step_and_exits_75(runs):
-    proc, killed = runs["first"]["term"], runs["at_kill"]["term"]
+    proc, stop = runs["stops"]["term"]
     assert proc.returncode == EXIT_REQUEUE, proc.stderr
-    assert "--resume runs/term" in proc.stderr and "Traceback" not in proc.stderr
-    step = killed["checkpoint"]["global_step"]
-    assert 200 <= step < TOTAL
+    assert "--resume runs/chain" in proc.stderr and "Traceback" not in proc.stderr
+    step = stop["checkpoint"]["global_step"]
+    assert 350 <= step < TOTAL
     # the logs were flushed: every evaluation up to the checkpoint is in the CSV, none after it
-    assert killed["rows"] == list(range(100, step + 1, 100))
-    assert not killed["done"]
+    assert stop["rows"] == list(range(50, step + 1, 50)) and not stop["done"]
 
 
 def test_sigterm_without_checkpoints_exits_143_and_keeps_the_logs(runs):
-    proc, killed = runs["first"]["term_no_checkpoints"], runs["at_kill"]["term_no_checkpoints"]
+    proc, stop = runs["no_checkpoints"]
     assert proc.returncode == EXIT_SIGTERM, proc.stderr
     assert "no checkpoint" in proc.stderr and "Traceback" not in proc.stderr
-    assert killed["checkpoint"] is None and killed["rows"][:2] == [100, 200]
+    assert stop["checkpoint"] is None and stop["rows"][:2] == [50, 100]
 
 
 def test_finished_run_keeps_its_checkpoint_and_marks_itself_done(runs):
@@ -193,11 +215,11 @@ def test_finished_run_keeps_its_checkpoint_and_marks_itself_done(runs):
     with open(run / "evaluations.csv", newline="") as f:
         returns = [float(r[1]) for r in list(csv.reader(f))[1:]]
     assert final["final_score"] == pytest.approx(np.mean(returns[-10:]))
+    assert json.loads(runs["short"][1])["global_step"] == 200  # the short run was done before it was extended
 
 
-@pytest.mark.parametrize("name", ["kill_mid", "term"])
-def test_tensorboard_continues_without_gaps_or_duplicates(runs, name):
-    ref, run = scalars(runs["dirs"]["reference"]), scalars(runs["dirs"][name])
+def test_tensorboard_continues_without_gaps_or_duplicates(runs):
+    ref, run = scalars(runs["dirs"]["reference"]), scalars(runs["dirs"]["chain"])
     for tag in ("eval/return_mean", "losses/qf_loss", "charts/episodic_return", "eval/final_score"):
         assert [s for s, _ in run[tag]] == [s for s, _ in ref[tag]], tag
         np.testing.assert_allclose([v for _, v in run[tag]], [v for _, v in ref[tag]], err_msg=tag)
