@@ -90,7 +90,8 @@ class Args:
     checkpoint_frequency: int = 0
     """write `runs/{run_name}/checkpoint.pt` every this many environment steps and at the end (0: never)"""
     resume: str | None = None
-    """continue the run in this folder from its checkpoint (flags must match its args.json; --total-timesteps may grow)"""
+    """continue the run in this folder from its checkpoint (other flags must match its args.json, except
+    --total-timesteps, which may grow)"""
 
 
 SCRIPT = "aeq_td3"
@@ -476,9 +477,9 @@ class Sigterm:
         cls.received = True
 
 
-def checkpoint_due(step, args):
+def checkpoint_due(step, args, stopping):
     k = args.checkpoint_frequency
-    return k > 0 and (step % k == 0 or step == args.total_timesteps or Sigterm.received)
+    return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
 
 
 def write_atomically(path, write):
@@ -520,8 +521,9 @@ def set_global_rng_state(state):
 def training_state(global_step, args, components, loop):
     """Everything the rest of the run depends on, as tensors and plain types: every component's state_dict()
     (agent, buffer, envs), the training loop's own variables and every global RNG."""
-    return {"script": SCRIPT, "global_step": global_step, "args": asdict(args), "torch_threads": torch.get_num_threads(),
-            "rng": global_rng_state(), "loop": loop, **{name: obj.state_dict() for name, obj in components.items()}}
+    return {"script": SCRIPT, "global_step": global_step, "args": asdict(args),
+            "torch_threads": torch.get_num_threads(), "rng": global_rng_state(), "loop": loop,
+            **{name: obj.state_dict() for name, obj in components.items()}}
 
 
 def save_checkpoint(path, state):
@@ -593,7 +595,8 @@ def resume_args(args: Args, argv) -> Args:
 
 
 def open_evaluations(run_dir, rows):
-    """evaluations.csv holding the header and `rows` (a resumed run drops the rows after its checkpoint), for appending."""
+    """evaluations.csv holding the header and `rows`, open for appending (a resume drops the rows after its
+    checkpoint)."""
     path, text = f"{run_dir}/evaluations.csv", io.StringIO()
     csv.writer(text).writerows([["global_step", "return_mean", "return_std", "length_mean"], *rows])
     write_atomically(path, lambda f: f.write(text.getvalue().encode()))
@@ -668,7 +671,8 @@ def train(args: Args):
         writer = resume_tensorboard(run_dir, start_step, eval_rows)
     else:
         writer = SummaryWriter(run_dir)
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        writer.add_text("hyperparameters",
+                        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     # what scripts/summarize_runs.py and a resume read back (a resume may have raised --total-timesteps)
     write_json(f"{run_dir}/args.json", {"script": SCRIPT, "args": asdict(replace(args, resume=None))})
     eval_file, eval_csv = open_evaluations(run_dir, eval_rows)
@@ -717,12 +721,13 @@ def train(args: Args):
                 eval_file.flush()
                 writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
 
-            if checkpoint_due(global_step + 1, args):
+            stopping = Sigterm.received  # read once: a SIGTERM landing after this is handled after the next step
+            if checkpoint_due(global_step + 1, args, stopping):
                 writer.flush()  # the logs up to the checkpoint are on disk before it is
                 loop = {"obs": torch.as_tensor(obs), "evaluations": eval_rows, "nonfinite": nonfinite,
                         "actor_loss": actor_loss, "wall_time_s": time.time() - start_time}
                 save_checkpoint(f"{run_dir}/{CHECKPOINT}", training_state(global_step + 1, args, components, loop))
-            if Sigterm.received:
+            if stopping:
                 raise Preempted(global_step + 1, run_dir, checkpointed=args.checkpoint_frequency > 0)
 
         stop_if_diverged(nonfinite, args.total_timesteps, run_dir)

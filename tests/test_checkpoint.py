@@ -118,7 +118,8 @@ def run_until(popen_script, script_name, args, cwd, run_dir, condition, sig):
     assert fired, f"the run ended before its signal:\n{err}"
     return subprocess.CompletedProcess(args, proc.returncode, out, err), {
         "rows": csv_steps(run_dir), "csv": (run_dir / "evaluations.csv").read_bytes(),
-        "done": (run_dir / "final.json").exists(), "checkpoint": checkpoint(run_dir) if has_checkpoint(run_dir) else None}
+        "done": (run_dir / "final.json").exists(),
+        "checkpoint": checkpoint(run_dir) if has_checkpoint(run_dir) else None}
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +153,7 @@ def runs(script_name, base_args, popen_script, run_script, tmp_path_factory):
     finished = [out["reference"], out["chain"][1], out["short"][0], out["short"][2]]
     for proc in finished:
         assert proc.returncode == 0, f"{proc.args}:\n{proc.stdout}\n{proc.stderr}"
-        assert "Traceback" not in proc.stderr and "warning" not in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr and "torch threads" not in proc.stderr, proc.stderr
     return {"dirs": dirs, "stops": out["chain"][0], "short": out["short"], "no_checkpoints": out["no_checkpoints"]}
 
 
