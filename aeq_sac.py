@@ -739,7 +739,7 @@ def train(args: Args):
         writer = SummaryWriter(run_dir)
         writer.add_text("hyperparameters",
                         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    # what scripts/summarize_runs.py and a resume read back (a resume may have raised --total-timesteps)
+    # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
     write_json(f"{run_dir}/args.json", {"script": SCRIPT, "args": asdict(replace(args, resume=None))})
     eval_file, eval_csv = open_evaluations(run_dir, eval_rows)
 
