@@ -731,8 +731,8 @@ def train(args: Args):
     stats, eval_rows, start_step, wall_time = {}, [], 0, 0.0
     if ckpt is not None:
         start_step, loop = restore_training_state(ckpt, components, device)
-        obs, eval_rows, nonfinite, wall_time = (loop["obs"].numpy(), loop["evaluations"], loop["nonfinite"],
-                                                loop["wall_time_s"])
+        obs, eval_rows, nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
+        wall_time = loop["wall_time_s"]
         remove_if_present(f"{run_dir}/{FINAL}", f"{run_dir}/{CHECKPOINT}.tmp")
         writer = resume_tensorboard(run_dir, start_step, eval_rows)
     else:

@@ -665,8 +665,8 @@ def train(args: Args):
     stats, actor_loss, eval_rows, start_step, wall_time = {}, None, [], 0, 0.0
     if ckpt is not None:
         start_step, loop = restore_training_state(ckpt, components, device)
-        obs, eval_rows, nonfinite, actor_loss, wall_time = (loop["obs"].numpy(), loop["evaluations"], loop["nonfinite"],
-                                                            loop["actor_loss"], loop["wall_time_s"])
+        obs, eval_rows, nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
+        actor_loss, wall_time = loop["actor_loss"], loop["wall_time_s"]
         remove_if_present(f"{run_dir}/{FINAL}", f"{run_dir}/{CHECKPOINT}.tmp")
         writer = resume_tensorboard(run_dir, start_step, eval_rows)
     else:
