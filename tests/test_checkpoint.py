@@ -2,12 +2,12 @@
 
 The contract: on the CPU, a run killed at any point after its first checkpoint and resumed writes an
 evaluations.csv byte-identical to the same run never interrupted, and the same final weights. The runs are
-tiny (TINY_ARGS, 400 Hopper steps, learning from 50, an evaluation every 50, a checkpoint every 100) and all
-independent ones run at once.
+tiny (TINY_ARGS, 400 Hopper steps, learning from 50, an evaluation every 50, a checkpoint every 100); one of
+them is interrupted three ways in turn (CHAIN) while the others run beside it. Refusals and the pieces
+(EpisodeRecorder, the buffer's state, the atomic write) are checked in process.
 """
 import csv
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -16,7 +16,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
