@@ -8,6 +8,8 @@ the buffer's filled rows), writing it (save_checkpoint: torch.save, fsync, renam
 resuming from it (load_checkpoint and restore_training_state, which replays the training env's episode, here
 999 steps into a 1000-step episode, the worst case). The buffer holds random rows: only its shape matters.
 Write to the file system the runs will use (--dir): a network file system is slower than a local disk.
+It also times one evaluation (--eval-episodes HalfCheetah episodes of 1000 steps), the longest a SIGTERM can
+wait for the step in progress to end before its checkpoint: the grace before SIGKILL should cover both.
 """
 import argparse
 import importlib
@@ -59,6 +61,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--dir", default=".", help="where to write the checkpoint (a temporary folder inside it)")
     parser.add_argument("--cuda", action="store_true", help="keep the buffer and the agent on the GPU")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes of the timed evaluation")
     opts = parser.parse_args()
     algo = importlib.import_module(opts.script)
     device = torch.device("cuda" if opts.cuda else "cpu")
@@ -83,6 +86,9 @@ def main():
         size = os.path.getsize(path)
     finally:
         shutil.rmtree(run_dir)
+    t0 = time.perf_counter()
+    algo.evaluate(components["agent"].actor, components["eval_env"], opts.eval_episodes, device)
+    evaluation = time.perf_counter() - t0
     cpu = platform.processor() or platform.machine()
     print(f"{opts.script}, {ENV_ID} shapes, {STORED:.0e} stored transitions, N = {args.num_q}; device {device}; "
           f"{os.cpu_count()} CPUs ({cpu}), torch {torch.__version__}, {torch.get_num_threads()} threads; "
@@ -95,6 +101,7 @@ def main():
         print(f"{label:<48}{statistics.median(times[name]):>10.2f}  {', '.join(f'{t:.2f}' for t in times[name])}")
     total = [sum(ts) for ts in zip(times["gather"], times["write"])]
     print(f"{'checkpoint (gather + write)':<48}{statistics.median(total):>10.2f}")
+    print(f"{f'one evaluation ({opts.eval_episodes} episodes)':<48}{evaluation:>10.2f}")
 
 
 if __name__ == "__main__":
