@@ -861,7 +861,8 @@ def resume_args(args: Args, argv) -> Args:
     if saved.get("script") != SCRIPT:
         raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {SCRIPT}")
     try:
-        saved_args = Args(**saved["args"])
+        # JSON turns tuples (--track-indices) into lists
+        saved_args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
     except TypeError as e:
         raise UsageError(f"--resume {run_dir}: its args.json does not fit {SCRIPT}'s flags ({e})") from None
     given = tyro.cli(Args, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
@@ -895,6 +896,18 @@ def resume_tensorboard(run_dir, step, scalars):
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     return writer
+
+
+def keep_rows_through(path, step):
+    """Rewrites the CSV at `path` (if any) without its rows after global step `step`, which a resume recomputes."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    text = io.StringIO()
+    # a row cut short by the kill has fewer fields than the header: drop it too
+    csv.writer(text).writerows([rows[0], *(r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step)])
+    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
 
 
 def remove_if_present(*paths):
@@ -942,6 +955,7 @@ def train(args: Args):
     agent = AEQSAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
     components = {"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}  # what a checkpoint saves and restores
+    os.makedirs(run_dir, exist_ok=True)
     if ckpt is not None:  # the instruments append to their CSVs: first drop what came after the checkpoint
         keep_rows_through(f"{run_dir}/bias.csv", ckpt["global_step"])
         keep_rows_through(f"{run_dir}/familiarity.csv", ckpt["global_step"])

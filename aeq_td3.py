@@ -810,7 +810,8 @@ def resume_args(args: Args, argv) -> Args:
     if saved.get("script") != SCRIPT:
         raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {SCRIPT}")
     try:
-        saved_args = Args(**saved["args"])
+        # JSON turns tuples (--track-indices) into lists
+        saved_args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
     except TypeError as e:
         raise UsageError(f"--resume {run_dir}: its args.json does not fit {SCRIPT}'s flags ({e})") from None
     given = tyro.cli(Args, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
@@ -907,6 +908,7 @@ def train(args: Args):
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device,
                       sim_state_dim=sim_state_size(env) if args.bias_eval_frequency else 0)
     components = {"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}  # what a checkpoint saves and restores
+    os.makedirs(run_dir, exist_ok=True)
     if ckpt is not None:  # the instruments append to their CSVs: first drop what came after the checkpoint
         keep_rows_through(f"{run_dir}/bias.csv", ckpt["global_step"])
         keep_rows_through(f"{run_dir}/familiarity.csv", ckpt["global_step"])

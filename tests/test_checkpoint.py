@@ -95,7 +95,10 @@ CHAIN = [
 def base_args(script_name, tiny_args):
     args = with_flags(tiny_args, ["--total-timesteps", TOTAL, "--learning-starts", 50, "--eval-frequency", 50,
                                   "--checkpoint-frequency", EVERY])
-    return args + SCRIPT_ARGS.get(script_name, []) + ["--save-model"]
+    # the instruments too, measuring at the checkpoint steps: their CSVs and scalars must resume exactly as well
+    instruments = ["--bias-eval-frequency", EVERY, "--bias-eval-states", 4, "--track-indices", 0, 7, 300,
+                   "--track-frequency", 30]
+    return args + SCRIPT_ARGS.get(script_name, []) + ["--save-model"] + [str(a) for a in instruments]
 
 
 def run_until(popen_script, script_name, args, cwd, run_dir, condition, sig):
@@ -168,6 +171,15 @@ def test_resumed_run_matches_the_uninterrupted_run(runs, script_name, name):
     assert json.loads((run / "args.json").read_text())["args"]["total_timesteps"] == TOTAL
 
 
+@pytest.mark.parametrize("name", ["chain", "short"])
+def test_resumed_instruments_match_the_uninterrupted_run(runs, name):
+    ref, run = runs["dirs"]["reference"], runs["dirs"][name]
+    for csv_name in ("bias.csv", "familiarity.csv"):
+        assert (run / csv_name).read_bytes() == (ref / csv_name).read_bytes(), csv_name
+    with open(ref / "bias.csv", newline="") as f:
+        assert [int(r[0]) for r in list(csv.reader(f))[1:]] == list(range(EVERY, TOTAL + 1, EVERY))
+
+
 def test_every_interruption_left_a_prefix_of_the_uninterrupted_csv(runs):
     ref = (runs["dirs"]["reference"] / "evaluations.csv").read_bytes()
     for stage, (_, stop) in runs["stops"].items():
@@ -220,7 +232,8 @@ def test_finished_run_keeps_its_checkpoint_and_marks_itself_done(runs):
 
 def test_tensorboard_continues_without_gaps_or_duplicates(runs):
     ref, run = scalars(runs["dirs"]["reference"]), scalars(runs["dirs"]["chain"])
-    for tag in ("eval/return_mean", "losses/qf_loss", "charts/episodic_return", "eval/final_score"):
+    for tag in ("eval/return_mean", "losses/qf_loss", "charts/episodic_return", "eval/final_score",
+                "bias/bias_mean", "aeq/familiarity_p50"):
         assert [s for s, _ in run[tag]] == [s for s, _ in ref[tag]], tag
         np.testing.assert_allclose([v for _, v in run[tag]], [v for _, v in ref[tag]], err_msg=tag)
 
