@@ -40,3 +40,20 @@ def test_no_runs_is_a_one_line_error(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "summarize_runs.py"), str(tmp_path)],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "no evaluations.csv" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_runs_group_by_their_args_json_and_failed_folders_are_left_out(tmp_path):
+    """A sweep's folders ({env}__{variant}__{seed}, no time) group by args.json's env_id and exp_name; a folder the
+    sweep moved aside after a failure (NAME.failed-N) holds the same args and must not count as another seed."""
+    import json
+    runs = tmp_path / "runs"
+    for name, returns in [("Walker2d-v5__SAC-2M__1", [10.0]), ("Walker2d-v5__SAC-2M__2", [30.0]),
+                          ("Walker2d-v5__SAC-2M__2.failed-1", [1000.0])]:
+        write_run(runs, name, returns)
+        (runs / name / "args.json").write_text(json.dumps(
+            {"script": "aeq_sac", "args": {"env_id": "Walker2d-v5", "exp_name": "SAC-2M"}}))
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "summarize_runs.py"), str(runs)],
+                         capture_output=True, text=True, check=True).stdout
+    line = next(line for line in out.splitlines() if "Walker2d-v5 | SAC-2M" in line)
+    assert "| 2 | 5000 | 20.0 ± 10.0 |" in line
+    assert "Table 1, 2000000: 4563.8 ± 294.3" in line  # Table 1's SAC (2M steps), not Table 2's (300k)
