@@ -24,6 +24,7 @@ from pathlib import Path
 import cloudpickle
 import submitit
 from submitit.core.job_environment import JobEnvironment
+from submitit.slurm.slurm import SlurmInfoWatcher
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -168,8 +169,9 @@ class RunJob(submitit.helpers.Checkpointable):
         Path(self.log).parent.mkdir(parents=True, exist_ok=True)
         usr_sig = JobEnvironment._usr_sig()
         with open(self.log, "a") as log:
-            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {state}: "
-                      f"{shlex.join(command)}\n")
+            threads = self.env.get("OMP_NUM_THREADS")
+            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {state}, "
+                      f"OMP_NUM_THREADS={threads}: {shlex.join(command)}\n")
             log.flush()
             # the script ignores submitit's timeout signal (its default action would kill it without a
             # checkpoint): checkpoint() below stops it with SIGTERM instead
@@ -184,6 +186,7 @@ class RunJob(submitit.helpers.Checkpointable):
                     time.sleep(0.5)
             finally:
                 pid_file.unlink(missing_ok=True)
+            log.write(f"=== exit {rc}\n")
         if rc == 0 and (self.run_dir / "final.json").exists():
             return {"status": "done", "state": state, **read_final(self.run_dir)}
         if rc == EXIT_REQUEUE:
@@ -203,6 +206,8 @@ class RunJob(submitit.helpers.Checkpointable):
                 proc.wait(timeout=STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 pass  # requeue anyway: the next attempt resumes from the last periodic checkpoint
+        with open(self.log, "a") as log:
+            log.write(f"=== exit {proc.returncode if proc else None}, requeued by submitit\n")
         return submitit.helpers.DelayedSubmission(RunJob(self.name, self.command, self.cwd, self.log, self.env))
 
     def __getstate__(self):
@@ -277,10 +282,13 @@ def expand(args):
     if len(set(args.seeds)) != len(args.seeds) or len(set(grid.variants)) != len(grid.variants) \
             or len(set(grid.env_ids)) != len(grid.env_ids):
         raise UsageError("--env-ids, --variants and --seeds must not repeat a value")
-    for v in grid.variants:
-        if not (ROOT / VARIANTS[v][0]).exists():
-            raise UsageError(f"{VARIANTS[v][0]} (needed by {v}) is not in {ROOT}")
     return [Run(e, v, s) for e in grid.env_ids for v in grid.variants for s in args.seeds], grid.not_run
+
+
+def check_scripts(runs):
+    for run in runs:
+        if not (ROOT / run.script).exists():
+            raise UsageError(f"{run.script} (needed by {run.variant}) is not in {ROOT}")
 
 
 def check_extra(extra, runs):
@@ -338,18 +346,15 @@ def pid_alive(pid):
 
 def slurm_states(job_ids):
     """{job_id: sacct State} for array tasks like 1234_5; {} where sacct is not available."""
-    command = ["sacct", "-o", "JobID,State", "--parsable2", "--noheader"]
+    command = ["sacct", "-o", "JobID,State", "--parsable2"]
     for array_id in sorted({j.split("_")[0] for j in job_ids}):
         command += ["-j", array_id]
     try:
         out = subprocess.run(command, capture_output=True, text=True, timeout=60).stdout
     except (OSError, subprocess.TimeoutExpired):
         return {}
-    states = {}
-    for line in out.splitlines():
-        job_id, _, state = line.partition("|")
-        states[job_id.strip()] = state.strip()
-    return states
+    # submitit's reader, which expands pending ranges such as 1234_[3-9%2]
+    return {job_id: info.get("State", "") for job_id, info in SlurmInfoWatcher().read_info(out).items()}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -468,8 +473,7 @@ def wait_for(jobs, progress, poll_s=1.0):
             time.sleep(poll_s)
 
 
-def execute_local(args, todo, progress):
-    executor = make_executor(args)
+def execute_local(args, executor, todo, progress):
     env = job_env(args)
     pending = list(todo)
     running = {}
@@ -493,8 +497,7 @@ def execute_local(args, todo, progress):
     return []
 
 
-def execute_slurm(args, todo, progress):
-    executor = make_executor(args)
+def execute_slurm(args, executor, todo, progress):
     env = job_env(args)
     run_jobs = [RunJob(run.name, run.command(args.checkpoint_frequency, args.extra), Path.cwd(),
                        LOGS / f"{run.name}.log", env) for run, _ in todo]
@@ -519,7 +522,8 @@ def execute_slurm(args, todo, progress):
 
 def display(command):
     """A command as a user would type it (python, the script's path from here)."""
-    shown = ["python", os.path.relpath(command[1]), *command[2:]]
+    script = Path(command[1])
+    shown = ["python", str(script.relative_to(Path.cwd()) if script.is_relative_to(Path.cwd()) else script), *command[2:]]
     return shlex.join(shown)
 
 
@@ -541,9 +545,9 @@ def parse(argv):
     ex.add_argument("--executor", choices=("local", "slurm"), default="local")
     ex.add_argument("--jobs", type=int, default=1, help="local: runs at once; each gets cores / jobs threads")
     ex.add_argument("--partition", help="slurm: the partition")
-    ex.add_argument("--time", default="24:00:00", help="slurm: each job's time limit (it requeues and resumes "
-                                                       "when reached; default 24:00:00)")
-    ex.add_argument("--cpus-per-run", type=int, default=1, help="slurm: cores (and torch threads) per run")
+    ex.add_argument("--time", help="slurm: each job's time limit; a run that reaches it is requeued and resumes "
+                                   "(default 24:00:00)")
+    ex.add_argument("--cpus-per-run", type=int, help="slurm: cores (and torch threads) per run (default 1)")
     ex.add_argument("--gpus-per-run", type=int, default=0, help="slurm: GPUs per run")
     ex.add_argument("--array-parallelism", type=int, help="slurm: at most this many runs of the array at once")
     ex.add_argument("--no-wait", action="store_true", help="slurm: submit and return without following the runs")
@@ -561,11 +565,14 @@ def parse(argv):
     if args.gpus_per_run < 0:
         raise UsageError(f"--gpus-per-run must not be negative, got {args.gpus_per_run}")
     if args.executor == "local":
-        used = [f"--{n.replace('_', '-')}" for n in ("partition", "gpus_per_run", "array_parallelism", "no_wait")
+        used = [f"--{n.replace('_', '-')}" for n in ("partition", "time", "cpus_per_run", "gpus_per_run",
+                                                      "array_parallelism", "no_wait")
                 if getattr(args, n) not in (None, 0, False)]
         if used:
             raise UsageError(f"{used[0]} is for --executor slurm")
     else:
+        args.time = args.time or "24:00:00"
+        args.cpus_per_run = args.cpus_per_run or 1
         parse_time(args.time)
     return args
 
@@ -585,6 +592,7 @@ def main(argv=None):
     try:
         args = parse(argv)
         runs, not_run = expand(args)
+        check_scripts(runs)
         check_extra(args.extra, runs)
         planned = plan(runs)
     except UsageError as e:
@@ -610,13 +618,20 @@ def main(argv=None):
     for run, how in elsewhere:
         print(f"left alone: {run.name} ({how})")
     LOGS.mkdir(parents=True, exist_ok=True)
+    try:
+        executor = make_executor(args) if todo else None
+    except UsageError as e:
+        sys.exit(f"error: {e}")
     progress = Progress(len(todo))
     # a SIGTERM to the sweep (a batch system, `timeout`) stops it as Ctrl-C does: runs keep their checkpoints
     signal.signal(signal.SIGTERM, interrupt)
     not_started = []
     try:
         if todo:
-            not_started = (execute_local if args.executor == "local" else execute_slurm)(args, todo, progress)
+            execute = execute_local if args.executor == "local" else execute_slurm
+            not_started = execute(args, executor, todo, progress)
+    except KeyboardInterrupt:  # a second Ctrl-C while the runs write their checkpoints
+        sys.exit("interrupted again: the stopped runs finish writing their checkpoints on their own")
     finally:
         progress.close()
     summarize(runs, already, elsewhere, progress.results, not_started)

@@ -1,0 +1,356 @@
+"""scripts/sweep.py: the paper's grids expand to the right runs, a rerun skips / resumes / reruns by each run's folder,
+a failed run stops no other, Ctrl-C leaves checkpoints, and the Slurm path writes the job array it should and
+requeues a preempted run that then resumes (with fake sbatch / sacct / scontrol / srun on PATH)."""
+import json
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from scripts import sweep
+from tests.conftest import ROOT, TINY_ARGS, subprocess_env
+
+SWEEP = ROOT / "scripts" / "sweep.py"
+# the sweep's tiny runs: TD3 (2 critics) on Hopper-v5 with TINY_ARGS' sizes, a checkpoint every 100 steps
+TINY_SWEEP = ["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "TD3", "--checkpoint-frequency", "100"]
+TINY_EXTRA = [a for k, a in enumerate(TINY_ARGS)
+              if not {a, TINY_ARGS[k - 1] if k else None} & {"--env-id", "--num-q"}]
+
+
+def run_sweep(args, cwd, env=None, timeout=240):
+    return subprocess.run([sys.executable, str(SWEEP), *map(str, args)], cwd=cwd, env=env or subprocess_env(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def grid(**kw):
+    args = SimpleNamespace(table=None, fig=None, script=None, env_ids=None, variants=None, seeds=[1, 2, 3, 4, 5])
+    args.__dict__.update(kw)
+    runs, not_run = sweep.expand(args)
+    return runs, not_run
+
+
+def cells(runs):
+    return {(r.env_id, r.variant) for r in runs}
+
+
+def flags(run):
+    return run.command(50_000, [])[2:]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# grid expansion
+
+
+def test_table_1_is_the_td3_table_on_five_tasks_with_sac_at_2m_steps():
+    runs, not_run = grid(table="1")
+    envs = ["HalfCheetah-v5", "Ant-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5"]
+    assert cells(runs) == {(e, v) for e in envs for v in ("AEQ-TD3", "AEQ-TD3-N2", "TD3", "SAC-2M")}
+    assert len(runs) == 4 * 5 * 5 and sorted({r.seed for r in runs}) == [1, 2, 3, 4, 5]
+    assert "PPO" in not_run
+    by_variant = {r.variant: r for r in runs}
+    assert by_variant["AEQ-TD3"].script == "aeq_td3.py" and "--num-q" not in flags(by_variant["AEQ-TD3"])
+    assert " --num-q 2 " in " ".join(flags(by_variant["AEQ-TD3-N2"])) + " "
+    assert "--num-q 2 --q-target min" in " ".join(flags(by_variant["TD3"]))
+    sac = " ".join(flags(by_variant["SAC-2M"]))
+    assert by_variant["SAC-2M"].script == "aeq_sac.py"
+    assert "--num-q 2 --q-target min --utd-ratio 1 --total-timesteps 2000000" in sac
+
+
+def test_table_2_is_the_sac_table_on_walker2d_and_ant():
+    runs, not_run = grid(table="2")
+    assert cells(runs) == {(e, v) for e in ("Walker2d-v5", "Ant-v5") for v in ("AEQ-SAC", "SAC", "SAC20", "REDQ")}
+    assert {r.script for r in runs} == {"aeq_sac.py"} and "TQC20" in not_run
+    by_variant = {r.variant: " ".join(flags(r)) for r in runs}
+    assert "--num-q 2 --q-target min --utd-ratio 1 " in by_variant["SAC"]
+    assert "--total-timesteps" not in by_variant["SAC"]  # aeq_sac.py's default, 300k steps
+    assert "--num-q 2 --q-target min --utd-ratio 20 " in by_variant["SAC20"]
+    assert "--q-target redq --num-min 2 " in by_variant["REDQ"]
+    assert "--q-target" not in by_variant["AEQ-SAC"]
+
+
+def test_table_3_is_the_ablations_with_ten_critics_on_ant_and_walker2d():
+    runs, _ = grid(table="3")
+    targets = {"TD3-Min-10": "min", "TD3-Mean-10": "mean", "TD3-REDQ-10": "redq", "AEQ-TD3-RF": "rf",
+               "AEQ-TD3-NF": "nf"}
+    assert cells(runs) == {(e, v) for e in ("Ant-v5", "Walker2d-v5") for v in [*targets, "AEQ-TD3", "TD3"]}
+    for run in runs:
+        line = " ".join(flags(run))
+        if run.variant in targets:
+            assert f"--q-target {targets[run.variant]}" in line and "--num-q" not in line  # N = 10, the default
+    assert all(r.script == "aeq_td3.py" for r in runs)
+
+
+def test_fig_8_varies_one_beta_with_the_other_at_one_half():
+    runs, _ = grid(fig="8", seeds=[1])
+    assert {r.env_id for r in runs} == {"HalfCheetah-v5"}
+    betas = {}
+    for run in runs:
+        f = flags(run)
+        if "--beta-b" in f:
+            betas[run.variant] = (f[f.index("--beta-b") + 1], f[f.index("--beta-s") + 1])
+    values = ("0.1", "0.3", "0.5", "0.7")
+    expected = {(b, "0.5") for b in values} | {("0.5", s) for s in values}
+    assert set(betas.values()) | {("0.5", "0.5")} == expected  # (0.5, 0.5) is the AEQ-TD3 row itself
+    assert all(v == f"AEQ-TD3-bb{b}-bs{s}" for v, (b, s) in betas.items())
+    assert {"AEQ-TD3", "TD3"} <= {r.variant for r in runs}  # the figure's centre and its TD3 line
+
+
+def test_a_run_folder_names_one_command_across_all_grids():
+    """Grids share runs (Table 3's and Fig. 8's TD3 are Table 1's): a folder name must always mean the same flags,
+    else a rerun would skip a run of another configuration as done (SAC at 300k vs 2M steps, say)."""
+    seen = {}
+    for key in sweep.GRIDS:
+        kind, number = key.split()
+        for run in grid(**{kind: number})[0]:
+            assert seen.setdefault(run.name, run.command(50_000, [])) == run.command(50_000, [])
+    assert {name.split("__")[1] for name in seen} == set(sweep.VARIANTS)  # every variant is in some grid
+
+
+def test_with_a_table_env_ids_seeds_and_variants_narrow_the_grid():
+    runs, _ = grid(table="1", env_ids=["Hopper-v5"], seeds=[7], variants=["TD3"])
+    assert [r.name for r in runs] == ["Hopper-v5__TD3__7"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--table", "4"], "--table 4"),
+    (["--fig", "3"], "--fig 3"),
+    (["--table", "1", "--variants", "REDQ"], "not a row of table 1"),
+    (["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "AEQ-SAC"], "AEQ-SAC is a variant of aeq_sac.py"),
+    (["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "NoSuch"], "unknown variant NoSuch"),
+    (["--script", "ppo.py", "--env-ids", "Hopper-v5", "--variants", "PPO"], "--script ppo.py"),
+    (["--script", "aeq_td3.py", "--variants", "TD3"], "needs --variants and --env-ids"),
+    (["--table", "3", "--fig", "8"], "exactly one of"),
+    (["--table", "3", "--jobs", "0"], "--jobs must be positive"),
+    (["--table", "3", "--partition", "gpu"], "--partition is for --executor slurm"),
+    (["--table", "3", "--executor", "slurm", "--time", "1:2:3:4"], "--time"),
+    (["--table", "3", "--", "--seed", "3"], "--seed is set by the sweep"),
+    (["--table", "3", "--variants", "TD3", "--", "--num-q=3"], "--num-q is set by the variant TD3"),
+])
+def test_bad_input_is_a_one_line_error(tmp_path, argv, message):
+    proc = run_sweep([*argv, "--dry-run"], tmp_path)
+    assert proc.returncode == 1 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_missing_script_is_a_one_line_error(tmp_path):
+    (tmp_path / "scripts").mkdir()
+    shutil.copy(SWEEP, tmp_path / "scripts" / "sweep.py")  # a checkout without aeq_td3.py beside it
+    proc = subprocess.run([sys.executable, str(tmp_path / "scripts" / "sweep.py"), "--table", "3", "--dry-run"],
+                          cwd=tmp_path, capture_output=True, text=True, env=subprocess_env())
+    assert proc.returncode == 1 and "aeq_td3.py" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_local_runs_split_the_cores(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
+    for jobs, threads in [(1, "8"), (3, "2"), (16, "1")]:
+        env = sweep.job_env(SimpleNamespace(executor="local", jobs=jobs))
+        assert env["OMP_NUM_THREADS"] == threads
+
+
+def test_slurm_time_limits_read_as_minutes():
+    assert [sweep.parse_time(t) for t in ("90", "1:30", "12:00:00", "2-00", "1-01:30", "1-00:00:59")] == \
+        [90, 1, 720, 2880, 1530, 1440]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# local sweeps of tiny real runs
+
+
+def read_final(run_dir):
+    return json.loads((run_dir / "final.json").read_text())
+
+
+def test_a_failed_run_stops_no_other_and_a_rerun_skips_what_is_done(tmp_path):
+    args = [*TINY_SWEEP[:3], "Hopper-v5", "NoSuchEnv-v0", *TINY_SWEEP[4:], "--seeds", "1", "--jobs", "2",
+            "--", *TINY_EXTRA]
+    proc = run_sweep(args, tmp_path)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    hopper = tmp_path / "runs" / "Hopper-v5__TD3__1"
+    score = read_final(hopper)["final_score"]
+    assert f"done     Hopper-v5__TD3__1  final score {score:.1f}" in proc.stdout
+    assert "1 done" in proc.stdout and "1 failed" in proc.stdout
+    # the failure's log tail, with the script's own error line
+    assert "failed: NoSuchEnv-v0__TD3__1" in proc.stdout and "error: --env-id NoSuchEnv-v0" in proc.stdout
+    assert "OMP_NUM_THREADS=1" in (tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log").read_text()  # 2 cores / 2
+
+    mtime = (hopper / "final.json").stat().st_mtime
+    again = run_sweep(args, tmp_path)
+    assert "0 done" in again.stdout and "1 already done" in again.stdout and "1 failed" in again.stdout
+    assert (hopper / "final.json").stat().st_mtime == mtime  # not run again
+
+
+def test_a_rerun_resumes_an_unfinished_run_and_moves_a_failed_one_aside(tmp_path):
+    runs = tmp_path / "runs"
+    env = subprocess_env()
+    base = [sys.executable, str(ROOT / "aeq_td3.py"), *TINY_EXTRA]  # the sweep's command, by hand
+    # seed 1: a finished run that lost its final.json after its checkpoint at step 200 = unfinished, resumable
+    # to the --total-timesteps 300 of the sweep (the budget may grow)
+    subprocess.run([*base, "--env-id", "Hopper-v5", "--exp-name", "TD3", "--seed", "1", "--num-q", "2",
+                    "--q-target", "min", "--run-name", "Hopper-v5__TD3__1", "--checkpoint-frequency", "100"],
+                   cwd=tmp_path, env=env, check=True, capture_output=True, timeout=180)
+    (runs / "Hopper-v5__TD3__1" / "final.json").unlink()
+    # seed 2: killed before its first checkpoint: a folder with logs and no checkpoint
+    killed = subprocess.Popen([*base, "--env-id", "Hopper-v5", "--exp-name", "TD3", "--seed", "2", "--num-q", "2",
+                               "--q-target", "min", "--run-name", "Hopper-v5__TD3__2",
+                               "--checkpoint-frequency", "100000"], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while not (runs / "Hopper-v5__TD3__2" / "args.json").exists():
+        assert killed.poll() is None
+        time.sleep(0.05)
+    killed.kill()
+    killed.wait()
+    failed_files = sorted(p.name for p in (runs / "Hopper-v5__TD3__2").iterdir())
+
+    args = [*TINY_SWEEP, "--seeds", "1", "2", "3", "--", *TINY_EXTRA, "--total-timesteps", "300"]
+    dry = run_sweep([*args, "--dry-run"], tmp_path)
+    assert "# resume: Hopper-v5__TD3__1" in dry.stdout and "--resume runs/Hopper-v5__TD3__1" in dry.stdout
+    assert "# rerun, moving the failed runs/Hopper-v5__TD3__2 to runs/Hopper-v5__TD3__2.failed-1" in dry.stdout
+    assert "# new: Hopper-v5__TD3__3" in dry.stdout
+    assert sorted(p.name for p in runs.iterdir()) == ["Hopper-v5__TD3__1", "Hopper-v5__TD3__2"]  # dry: no change
+
+    proc = run_sweep(args, tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "3 done (1 resumed, 1 rerun after a failure)" in proc.stdout
+    assert "Hopper-v5__TD3__1  final score" in proc.stdout and "(resumed)" in proc.stdout
+    for seed in (1, 2, 3):
+        assert read_final(runs / f"Hopper-v5__TD3__{seed}")["global_step"] == 300
+    assert sorted(p.name for p in (runs / "Hopper-v5__TD3__2.failed-1").iterdir()) == failed_files  # kept
+    log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    assert "resume, OMP_NUM_THREADS" in log and "--resume runs/Hopper-v5__TD3__1" in log
+
+
+def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_them(tmp_path):
+    args = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA, "--total-timesteps", "100000", "--eval-frequency", "50000"]
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=subprocess_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    while not (runs / "Hopper-v5__TD3__1" / "checkpoint.pt").exists():  # the first at step 100
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == sweep.EXIT_REQUEUE, out + err
+    assert "stopped  Hopper-v5__TD3__1" in out and "Traceback" not in err
+    assert not (runs / "Hopper-v5__TD3__1" / "final.json").exists()
+    assert f"=== exit {sweep.EXIT_REQUEUE}" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+
+    dry = run_sweep([*args, "--dry-run"], tmp_path)
+    assert "# resume: Hopper-v5__TD3__1" in dry.stdout
+
+
+def test_a_run_another_sweep_is_running_is_left_alone(tmp_path):
+    logs = tmp_path / "runs" / "sweep"
+    logs.mkdir(parents=True)
+    (logs / "Hopper-v5__TD3__1.job").write_text(json.dumps(
+        {"executor": "local", "job_id": str(os.getpid()), "host": os.uname().nodename}))
+    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "--dry-run"], tmp_path)
+    assert f"# running in another sweep on this machine (pid {os.getpid()}): Hopper-v5__TD3__1" in proc.stdout
+    assert "# new: Hopper-v5__TD3__2" in proc.stdout
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Slurm, without a cluster
+
+FAKE_SBATCH = """#!/bin/bash
+n=$(ls "$FAKE_SLURM" | grep -c '^job')
+cp "$1" "$FAKE_SLURM/job$n.sh"
+echo "Submitted batch job $((1234 + n))"
+"""
+FAKE_SACCT = """#!/bin/bash
+echo "JobID|State|NodeList"
+cat "$FAKE_SLURM/states" 2>/dev/null
+exit 0
+"""
+FAKE_SCONTROL = """#!/bin/bash
+echo "$@" >> "$FAKE_SLURM/scontrol"
+"""
+
+
+@pytest.fixture
+def fake_slurm(tmp_path):
+    bin_dir, record = tmp_path / "bin", tmp_path / "slurm"
+    bin_dir.mkdir()
+    record.mkdir()
+    for name, text in [("sbatch", FAKE_SBATCH), ("sacct", FAKE_SACCT), ("scontrol", FAKE_SCONTROL),
+                       ("srun", "#!/bin/bash\nexit 0\n"), ("squeue", "#!/bin/bash\nexit 0\n")]:
+        (bin_dir / name).write_text(text)
+        (bin_dir / name).chmod(0o755)
+    env = subprocess_env()
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
+    env["FAKE_SLURM"] = str(record)
+    return env, record
+
+
+SLURM_ARGS = ["--executor", "slurm", "--partition", "gpu", "--time", "4:00:00", "--cpus-per-run", "3",
+              "--gpus-per-run", "1", "--array-parallelism", "2", "--no-wait"]
+
+
+def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, fake_slurm):
+    env, record = fake_slurm
+    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--", *TINY_EXTRA], tmp_path, env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "submitted Slurm job array 1234 (3 runs)" in proc.stdout
+    script = (record / "job0.sh").read_text()
+    assert not (record / "job1.sh").exists()  # one sbatch call for all the runs
+    for line in ["#SBATCH --array=0-2%2", "#SBATCH --partition=gpu", "#SBATCH --time=240",
+                 "#SBATCH --cpus-per-task=3", "#SBATCH --gpus-per-node=1", "#SBATCH --requeue"]:
+        assert line in script.splitlines()
+    assert "#SBATCH --signal=USR2@" in script and "submitit.core._submit" in script
+
+    folder = tmp_path / "runs" / "sweep" / "submitit"
+    for k, seed in enumerate((1, 2, 3)):
+        with open(folder / f"1234_{k}_submitted.pkl", "rb") as f:
+            job = pickle.load(f).function
+        name = f"Hopper-v5__TD3__{seed}"
+        assert job.name == name and job.env["OMP_NUM_THREADS"] == "3"
+        assert job.command == [sys.executable, str(ROOT / "aeq_td3.py"), "--run-name", name, "--exp-name", "TD3",
+                               "--env-id", "Hopper-v5", "--seed", str(seed), "--num-q", "2", "--q-target", "min",
+                               "--checkpoint-frequency", "100", *TINY_EXTRA]
+
+    # the same sweep again: queued or running jobs are left alone, a failed one is submitted again
+    (record / "states").write_text("1234_0|RUNNING|node1\n1234_1|PENDING|\n1234_2|FAILED|node2\n")
+    again = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--", *TINY_EXTRA], tmp_path, env)
+    assert "left alone: Hopper-v5__TD3__1 (running on Slurm (job 1234_0))" in again.stdout
+    assert "left alone: Hopper-v5__TD3__2 (pending on Slurm (job 1234_1))" in again.stdout
+    assert "submitted Slurm job array 1235 (1 runs)" in again.stdout
+    assert "--array" not in (record / "job1.sh").read_text()  # one run: a plain job
+
+
+def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path, fake_slurm):
+    """Plays Slurm's part by hand: runs the job array's task 0 as sbatch would, sends submitit's timeout /
+    preemption signal while the script trains, then runs the requeued task again."""
+    env, record = fake_slurm
+    args = [*TINY_SWEEP, "--seeds", "1", "2", *SLURM_ARGS, "--", *TINY_EXTRA, "--total-timesteps", "1000"]
+    assert run_sweep(args, tmp_path, env).returncode == 0
+    folder = tmp_path / "runs" / "sweep" / "submitit"
+    task = dict(env, SUBMITIT_EXECUTOR="slurm", SLURM_JOB_ID="1236", SLURM_ARRAY_JOB_ID="1234",
+                SLURM_ARRAY_TASK_ID="0", SLURM_PROCID="0", SLURM_NTASKS="1", SLURM_LOCALID="0", SLURM_NODEID="0")
+    command = [sys.executable, "-u", "-m", "submitit.core._submit", str(folder)]
+    run_dir = tmp_path / "runs" / "Hopper-v5__TD3__1"
+    job = subprocess.Popen(command, cwd=tmp_path, env=task, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    while not (run_dir / "checkpoint.pt").exists():  # step 100 of 1000
+        assert job.poll() is None, job.communicate()
+        time.sleep(0.05)
+    job.send_signal(signal.SIGUSR2)  # what Slurm sends --signal's seconds before the time limit
+    out, _ = job.communicate(timeout=120)
+    assert "requeue 1234_0" in (record / "scontrol").read_text(), out
+    log = tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log"
+    assert f"=== exit {sweep.EXIT_REQUEUE}" in log.read_text()  # the script wrote its checkpoint on SIGTERM
+    assert not (run_dir / "final.json").exists()
+
+    requeued = subprocess.run(command, cwd=tmp_path, env=task, capture_output=True, text=True, timeout=180)
+    assert requeued.returncode == 0, requeued.stdout + requeued.stderr
+    assert "resume, OMP_NUM_THREADS=3" in log.read_text() and "--resume runs/Hopper-v5__TD3__1" in log.read_text()
+    assert read_final(run_dir)["global_step"] == 1000
+    with open(folder / "1234_0_0_result.pkl", "rb") as f:
+        outcome, result = pickle.load(f)
+    assert outcome == "success" and result["status"] == "done" and result["state"] == "resume"
