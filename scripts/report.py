@@ -15,6 +15,7 @@ import argparse
 import csv
 import io
 import json
+import re
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -140,10 +141,15 @@ def read_scalars(folder, tags):
 
 
 def run_folders(runs_dir):
-    """RUNS_DIR itself and every folder below it that holds args.json, evaluations.csv or TensorBoard events."""
+    """RUNS_DIR itself and every folder below it that holds args.json, evaluations.csv or TensorBoard events,
+    except the failed attempts scripts/sweep.py moved aside (NAME.failed-N: the same run again, not a seed)."""
     folders = [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]
-    return [d for d in folders if (d / "args.json").exists() or (d / "evaluations.csv").exists()
+    runs = [d for d in folders if (d / "args.json").exists() or (d / "evaluations.csv").exists()
             or any(d.glob("events.out.tfevents.*"))]
+    failed = [d for d in runs if re.search(r"\.failed-\d+$", d.name)]
+    for d in failed:
+        warn(f"{d}: a failed attempt that scripts/sweep.py moved aside: skipped")
+    return [d for d in runs if d not in failed]
 
 
 def load_runs(runs_dir, optional=False):
@@ -207,8 +213,14 @@ def paper_results():
 
 def paper_cell(paper, env_id, exp_name, steps):
     # SAC is a row of Table 1 (2M steps) and of Table 2 (300k steps) on Walker2d and Ant: take the table whose
-    # step count is closest to the runs' (paper envs are -v2, ours -v5: match the name without its version)
-    rows = paper.get((env_id.split("-")[0], exp_name))
+    # step count is closest to the runs' (paper envs are -v2, ours -v5: match the name without its version).
+    # A name with a budget suffix (scripts/sweep.py's SAC-2M, which keeps its folders apart from Table 2's SAC)
+    # is the paper's row without it, at that budget.
+    env = env_id.split("-")[0]
+    suffix = re.fullmatch(r"(.+)-(\d+)([kM])", exp_name)
+    if (env, exp_name) not in paper and suffix:
+        exp_name, steps = suffix[1], int(suffix[2]) * {"k": 1000, "M": 1_000_000}[suffix[3]]
+    rows = paper.get((env, exp_name))
     return min(rows, key=lambda row: abs(row[1] - steps)) if rows else None
 
 

@@ -125,6 +125,23 @@ def test_sac_is_matched_to_the_table_with_the_closest_step_count(tmp_path, capsy
     assert table in run_report(capsys, runs).out
 
 
+def test_a_budget_suffix_names_the_papers_row_at_that_budget(tmp_path, capsys):
+    """scripts/sweep.py names Table 1's SAC SAC-2M (its folders would collide with Table 2's SAC otherwise)."""
+    runs = tmp_path / "runs"
+    write_run(runs, "Walker2d-v5__SAC-2M__1", [1.0] * 3, env_id="Walker2d-v5", exp_name="SAC-2M",
+              total_timesteps=30_000, eval_frequency=10_000)  # a short trial of the 2M-step row
+    assert "Table 1, 2000000: 4563.8 ± 294.3" in row_of(run_report(capsys, runs).out, "Walker2d-v5", "SAC-2M")
+
+
+def test_failed_attempts_the_sweep_moved_aside_are_no_seeds(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0])
+    failed = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1.failed-1", [1000.0])  # same args.json, same seed
+    res = run_report(capsys, runs)
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 5000 | 10.0 ± 0.0 |" in res.out
+    assert f"warning: {failed}: a failed attempt that scripts/sweep.py moved aside: skipped" in res.err
+
+
 def test_plots_are_written_only_for_the_files_the_runs_have(tmp_path, capsys):
     runs = tmp_path / "runs"
     write_run(runs, "a", [1.0, 2.0, 3.0])

@@ -24,7 +24,10 @@ TINY_EXTRA = [a for k, a in enumerate(TINY_ARGS)
               if not {a, TINY_ARGS[k - 1] if k else None} & {"--env-id", "--num-q"}]
 
 
-def run_sweep(args, cwd, env=None, timeout=240):
+def run_sweep(args, cwd, env=None, timeout=240, dry_run=False):
+    if dry_run:  # before the extra flags
+        k = args.index("--") if "--" in args else len(args)
+        args = [*args[:k], "--dry-run", *args[k:]]
     return subprocess.run([sys.executable, str(SWEEP), *map(str, args)], cwd=cwd, env=env or subprocess_env(),
                           capture_output=True, text=True, timeout=timeout)
 
@@ -134,7 +137,7 @@ def test_with_a_table_env_ids_seeds_and_variants_narrow_the_grid():
     (["--table", "3", "--variants", "TD3", "--", "--num-q=3"], "--num-q is set by the variant TD3"),
 ])
 def test_bad_input_is_a_one_line_error(tmp_path, argv, message):
-    proc = run_sweep([*argv, "--dry-run"], tmp_path)
+    proc = run_sweep(argv, tmp_path, dry_run=True)
     assert proc.returncode == 1 and message in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
@@ -168,63 +171,44 @@ def read_final(run_dir):
     return json.loads((run_dir / "final.json").read_text())
 
 
-def test_a_failed_run_stops_no_other_and_a_rerun_skips_what_is_done(tmp_path):
-    args = [*TINY_SWEEP[:3], "Hopper-v5", "NoSuchEnv-v0", *TINY_SWEEP[4:], "--seeds", "1", "--jobs", "2",
-            "--", *TINY_EXTRA]
-    proc = run_sweep(args, tmp_path)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    hopper = tmp_path / "runs" / "Hopper-v5__TD3__1"
-    score = read_final(hopper)["final_score"]
-    assert f"done     Hopper-v5__TD3__1  final score {score:.1f}" in proc.stdout
-    assert "1 done" in proc.stdout and "1 failed" in proc.stdout
-    # the failure's log tail, with the script's own error line
-    assert "failed: NoSuchEnv-v0__TD3__1" in proc.stdout and "error: --env-id NoSuchEnv-v0" in proc.stdout
-    assert "OMP_NUM_THREADS=1" in (tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log").read_text()  # 2 cores / 2
-
-    mtime = (hopper / "final.json").stat().st_mtime
-    again = run_sweep(args, tmp_path)
-    assert "0 done" in again.stdout and "1 already done" in again.stdout and "1 failed" in again.stdout
-    assert (hopper / "final.json").stat().st_mtime == mtime  # not run again
-
-
-def test_a_rerun_resumes_an_unfinished_run_and_moves_a_failed_one_aside(tmp_path):
+def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_path):
     runs = tmp_path / "runs"
-    env = subprocess_env()
-    base = [sys.executable, str(ROOT / "aeq_td3.py"), *TINY_EXTRA]  # the sweep's command, by hand
-    # seed 1: a finished run that lost its final.json after its checkpoint at step 200 = unfinished, resumable
-    # to the --total-timesteps 300 of the sweep (the budget may grow)
-    subprocess.run([*base, "--env-id", "Hopper-v5", "--exp-name", "TD3", "--seed", "1", "--num-q", "2",
-                    "--q-target", "min", "--run-name", "Hopper-v5__TD3__1", "--checkpoint-frequency", "100"],
-                   cwd=tmp_path, env=env, check=True, capture_output=True, timeout=180)
-    (runs / "Hopper-v5__TD3__1" / "final.json").unlink()
-    # seed 2: killed before its first checkpoint: a folder with logs and no checkpoint
-    killed = subprocess.Popen([*base, "--env-id", "Hopper-v5", "--exp-name", "TD3", "--seed", "2", "--num-q", "2",
-                               "--q-target", "min", "--run-name", "Hopper-v5__TD3__2",
-                               "--checkpoint-frequency", "100000"], cwd=tmp_path, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    while not (runs / "Hopper-v5__TD3__2" / "args.json").exists():
-        assert killed.poll() is None
-        time.sleep(0.05)
-    killed.kill()
-    killed.wait()
-    failed_files = sorted(p.name for p in (runs / "Hopper-v5__TD3__2").iterdir())
+    first = [*TINY_SWEEP[:3], "Hopper-v5", "NoSuchEnv-v0", *TINY_SWEEP[4:], "--seeds", "1", "2", "3", "--jobs", "2",
+             "--", *TINY_EXTRA]
+    proc = run_sweep(first, tmp_path)
+    # a failed run stops no other, and the summary shows the end of its log
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "3 done" in proc.stdout and "3 failed" in proc.stdout
+    score = read_final(runs / "Hopper-v5__TD3__1")["final_score"]
+    assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in proc.stdout
+    assert "failed: NoSuchEnv-v0__TD3__1" in proc.stdout and "error: --env-id NoSuchEnv-v0" in proc.stdout
+    log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    assert "fresh, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
 
-    args = [*TINY_SWEEP, "--seeds", "1", "2", "3", "--", *TINY_EXTRA, "--total-timesteps", "300"]
-    dry = run_sweep([*args, "--dry-run"], tmp_path)
+    # seed 1 unfinished (its checkpoint, no final.json); seed 2 failed before its first checkpoint (a folder
+    # with logs only); seed 3 done
+    (runs / "Hopper-v5__TD3__1" / "final.json").unlink()
+    for name in ("final.json", "checkpoint.pt"):
+        (runs / "Hopper-v5__TD3__2" / name).unlink()
+    failed_files = sorted(p.name for p in (runs / "Hopper-v5__TD3__2").iterdir())
+    done_mtime = (runs / "Hopper-v5__TD3__3" / "final.json").stat().st_mtime
+
+    again = [*TINY_SWEEP, "--seeds", "1", "2", "3", "--jobs", "2", "--", *TINY_EXTRA, "--total-timesteps", "300"]
+    dry = run_sweep(again, tmp_path, dry_run=True)
     assert "# resume: Hopper-v5__TD3__1" in dry.stdout and "--resume runs/Hopper-v5__TD3__1" in dry.stdout
     assert "# rerun, moving the failed runs/Hopper-v5__TD3__2 to runs/Hopper-v5__TD3__2.failed-1" in dry.stdout
-    assert "# new: Hopper-v5__TD3__3" in dry.stdout
-    assert sorted(p.name for p in runs.iterdir()) == ["Hopper-v5__TD3__1", "Hopper-v5__TD3__2"]  # dry: no change
+    assert "# done: runs/Hopper-v5__TD3__3" in dry.stdout
+    assert not (runs / "Hopper-v5__TD3__2.failed-1").exists()  # a dry run changes nothing
 
-    proc = run_sweep(args, tmp_path)
+    proc = run_sweep(again, tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "3 done (1 resumed, 1 rerun after a failure)" in proc.stdout
-    assert "Hopper-v5__TD3__1  final score" in proc.stdout and "(resumed)" in proc.stdout
-    for seed in (1, 2, 3):
-        assert read_final(runs / f"Hopper-v5__TD3__{seed}")["global_step"] == 300
+    assert "2 done (1 resumed, 1 rerun after a failure), 1 already done, 0 failed" in proc.stdout
+    assert "(resumed)" in next(line for line in proc.stdout.splitlines() if "Hopper-v5__TD3__1" in line)
+    assert read_final(runs / "Hopper-v5__TD3__1")["global_step"] == 300  # continued to the grown budget
+    assert read_final(runs / "Hopper-v5__TD3__2")["global_step"] == 300
     assert sorted(p.name for p in (runs / "Hopper-v5__TD3__2.failed-1").iterdir()) == failed_files  # kept
-    log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
-    assert "resume, OMP_NUM_THREADS" in log and "--resume runs/Hopper-v5__TD3__1" in log
+    assert (runs / "Hopper-v5__TD3__3" / "final.json").stat().st_mtime == done_mtime  # not run again
+    assert "--resume runs/Hopper-v5__TD3__1" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
 
 
 def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_them(tmp_path):
@@ -242,7 +226,7 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     assert not (runs / "Hopper-v5__TD3__1" / "final.json").exists()
     assert f"=== exit {sweep.EXIT_REQUEUE}" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
 
-    dry = run_sweep([*args, "--dry-run"], tmp_path)
+    dry = run_sweep(args, tmp_path, dry_run=True)
     assert "# resume: Hopper-v5__TD3__1" in dry.stdout
 
 
@@ -251,7 +235,7 @@ def test_a_run_another_sweep_is_running_is_left_alone(tmp_path):
     logs.mkdir(parents=True)
     (logs / "Hopper-v5__TD3__1.job").write_text(json.dumps(
         {"executor": "local", "job_id": str(os.getpid()), "host": os.uname().nodename}))
-    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "--dry-run"], tmp_path)
+    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2"], tmp_path, dry_run=True)
     assert f"# running in another sweep on this machine (pid {os.getpid()}): Hopper-v5__TD3__1" in proc.stdout
     assert "# new: Hopper-v5__TD3__2" in proc.stdout
 
@@ -289,13 +273,14 @@ def fake_slurm(tmp_path):
     return env, record
 
 
-SLURM_ARGS = ["--executor", "slurm", "--partition", "gpu", "--time", "4:00:00", "--cpus-per-run", "3",
-              "--gpus-per-run", "1", "--array-parallelism", "2", "--no-wait"]
+SLURM_ARGS = ["--executor", "slurm", "--partition", "gpu", "--time", "4:00:00", "--gpus-per-run", "1",
+              "--array-parallelism", "2", "--no-wait"]
 
 
 def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, fake_slurm):
     env, record = fake_slurm
-    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--", *TINY_EXTRA], tmp_path, env)
+    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--cpus-per-run", "3", "--",
+                      *TINY_EXTRA], tmp_path, env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "submitted Slurm job array 1234 (3 runs)" in proc.stdout
     script = (record / "job0.sh").read_text()
@@ -317,7 +302,8 @@ def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, f
 
     # the same sweep again: queued or running jobs are left alone, a failed one is submitted again
     (record / "states").write_text("1234_0|RUNNING|node1\n1234_1|PENDING|\n1234_2|FAILED|node2\n")
-    again = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--", *TINY_EXTRA], tmp_path, env)
+    again = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--cpus-per-run", "3", "--",
+                       *TINY_EXTRA], tmp_path, env)
     assert "left alone: Hopper-v5__TD3__1 (running on Slurm (job 1234_0))" in again.stdout
     assert "left alone: Hopper-v5__TD3__2 (pending on Slurm (job 1234_1))" in again.stdout
     assert "submitted Slurm job array 1235 (1 runs)" in again.stdout
@@ -328,7 +314,7 @@ def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path
     """Plays Slurm's part by hand: runs the job array's task 0 as sbatch would, sends submitit's timeout /
     preemption signal while the script trains, then runs the requeued task again."""
     env, record = fake_slurm
-    args = [*TINY_SWEEP, "--seeds", "1", "2", *SLURM_ARGS, "--", *TINY_EXTRA, "--total-timesteps", "1000"]
+    args = [*TINY_SWEEP, "--seeds", "1", "2", *SLURM_ARGS, "--", *TINY_EXTRA, "--total-timesteps", "400"]
     assert run_sweep(args, tmp_path, env).returncode == 0
     folder = tmp_path / "runs" / "sweep" / "submitit"
     task = dict(env, SUBMITIT_EXECUTOR="slurm", SLURM_JOB_ID="1236", SLURM_ARRAY_JOB_ID="1234",
@@ -337,7 +323,7 @@ def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path
     run_dir = tmp_path / "runs" / "Hopper-v5__TD3__1"
     job = subprocess.Popen(command, cwd=tmp_path, env=task, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
-    while not (run_dir / "checkpoint.pt").exists():  # step 100 of 1000
+    while not (run_dir / "checkpoint.pt").exists():  # step 100 of 400
         assert job.poll() is None, job.communicate()
         time.sleep(0.05)
     job.send_signal(signal.SIGUSR2)  # what Slurm sends --signal's seconds before the time limit
@@ -349,8 +335,8 @@ def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path
 
     requeued = subprocess.run(command, cwd=tmp_path, env=task, capture_output=True, text=True, timeout=180)
     assert requeued.returncode == 0, requeued.stdout + requeued.stderr
-    assert "resume, OMP_NUM_THREADS=3" in log.read_text() and "--resume runs/Hopper-v5__TD3__1" in log.read_text()
-    assert read_final(run_dir)["global_step"] == 1000
+    assert "resume, OMP_NUM_THREADS=1" in log.read_text() and "--resume runs/Hopper-v5__TD3__1" in log.read_text()
+    assert read_final(run_dir)["global_step"] == 400
     with open(folder / "1234_0_0_result.pkl", "rb") as f:
         outcome, result = pickle.load(f)
     assert outcome == "success" and result["status"] == "done" and result["state"] == "resume"
