@@ -273,7 +273,7 @@ def expand(args):
             outside = [v for v in args.variants if v not in grid.variants]
             if outside:
                 raise UsageError(f"--variants {' '.join(outside)}: not a row of {key} ({', '.join(grid.variants)})")
-            grid = Grid(grid.env_ids, tuple(args.variants), grid.not_run)
+            grid = Grid(grid.env_ids, tuple(args.variants))
         if args.env_ids:
             grid = Grid(tuple(args.env_ids), grid.variants, grid.not_run)
     unknown = [v for v in grid.variants if v not in VARIANTS]
