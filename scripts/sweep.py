@@ -448,6 +448,7 @@ class Progress:
         self.results = {}
 
     def finished(self, run, how, status, details):
+        how = details.get("state", how)  # how the last attempt started: a requeued run resumed
         self.results[run.name] = (how, status)
         if status == "done":
             line = (f"done     {run.name}  final score {details['final_score']:.1f}  "

@@ -173,15 +173,15 @@ def read_final(run_dir):
 
 def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_path):
     runs = tmp_path / "runs"
-    first = [*TINY_SWEEP[:3], "Hopper-v5", "NoSuchEnv-v0", *TINY_SWEEP[4:], "--seeds", "1", "2", "3", "--jobs", "2",
-             "--", *TINY_EXTRA]
+    # seed -1 fails (the script refuses it) before it makes a folder
+    first = [*TINY_SWEEP, "--seeds", "1", "2", "3", "-1", "--jobs", "2", "--", *TINY_EXTRA]
     proc = run_sweep(first, tmp_path)
     # a failed run stops no other, and the summary shows the end of its log
     assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "3 done" in proc.stdout and "3 failed" in proc.stdout
+    assert "3 done" in proc.stdout and "1 failed" in proc.stdout
     score = read_final(runs / "Hopper-v5__TD3__1")["final_score"]
     assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in proc.stdout
-    assert "failed: NoSuchEnv-v0__TD3__1" in proc.stdout and "error: --env-id NoSuchEnv-v0" in proc.stdout
+    assert "failed: Hopper-v5__TD3__-1" in proc.stdout and "    error: --seed must lie in" in proc.stdout
     log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
     assert "fresh, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
 
@@ -310,18 +310,24 @@ def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, f
     assert "--array" not in (record / "job1.sh").read_text()  # one run: a plain job
 
 
-def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path, fake_slurm):
-    """Plays Slurm's part by hand: runs the job array's task 0 as sbatch would, sends submitit's timeout /
-    preemption signal while the script trains, then runs the requeued task again."""
+def test_a_preempted_slurm_job_requeues_and_resumes_and_the_sweep_follows_it(tmp_path, fake_slurm):
+    """Plays Slurm's part by hand: runs the array's tasks as Slurm would, sends task 0 submitit's timeout /
+    preemption signal while its script trains, then runs the requeued task; the sweep follows both to the end."""
     env, record = fake_slurm
-    args = [*TINY_SWEEP, "--seeds", "1", "2", *SLURM_ARGS, "--", *TINY_EXTRA, "--total-timesteps", "400"]
-    assert run_sweep(args, tmp_path, env).returncode == 0
+    args = [*TINY_SWEEP, "--seeds", "1", "2", *[a for a in SLURM_ARGS if a != "--no-wait"], "--",
+            *TINY_EXTRA, "--total-timesteps", "400"]
+    follower = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     folder = tmp_path / "runs" / "sweep" / "submitit"
-    task = dict(env, SUBMITIT_EXECUTOR="slurm", SLURM_JOB_ID="1236", SLURM_ARRAY_JOB_ID="1234",
-                SLURM_ARRAY_TASK_ID="0", SLURM_PROCID="0", SLURM_NTASKS="1", SLURM_LOCALID="0", SLURM_NODEID="0")
+    while not (folder / "1234_1_submitted.pkl").exists():
+        assert follower.poll() is None, follower.communicate()
+        time.sleep(0.1)
+    task = dict(env, SUBMITIT_EXECUTOR="slurm", SLURM_ARRAY_JOB_ID="1234", SLURM_PROCID="0", SLURM_NTASKS="1",
+                SLURM_LOCALID="0", SLURM_NODEID="0")
     command = [sys.executable, "-u", "-m", "submitit.core._submit", str(folder)]
+    task0 = dict(task, SLURM_JOB_ID="1236", SLURM_ARRAY_TASK_ID="0")
     run_dir = tmp_path / "runs" / "Hopper-v5__TD3__1"
-    job = subprocess.Popen(command, cwd=tmp_path, env=task, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    job = subprocess.Popen(command, cwd=tmp_path, env=task0, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
     while not (run_dir / "checkpoint.pt").exists():  # step 100 of 400
         assert job.poll() is None, job.communicate()
@@ -333,10 +339,15 @@ def test_a_preempted_slurm_job_requeues_and_resumes_from_its_checkpoint(tmp_path
     assert f"=== exit {sweep.EXIT_REQUEUE}" in log.read_text()  # the script wrote its checkpoint on SIGTERM
     assert not (run_dir / "final.json").exists()
 
-    requeued = subprocess.run(command, cwd=tmp_path, env=task, capture_output=True, text=True, timeout=180)
-    assert requeued.returncode == 0, requeued.stdout + requeued.stderr
+    for k in (0, 1):  # the requeued task 0, and task 1
+        ran = subprocess.run(command, cwd=tmp_path, env=dict(task, SLURM_JOB_ID=str(1236 + k),
+                                                           SLURM_ARRAY_TASK_ID=str(k)),
+                             capture_output=True, text=True, timeout=180)
+        assert ran.returncode == 0, ran.stdout + ran.stderr
     assert "resume, OMP_NUM_THREADS=1" in log.read_text() and "--resume runs/Hopper-v5__TD3__1" in log.read_text()
     assert read_final(run_dir)["global_step"] == 400
-    with open(folder / "1234_0_0_result.pkl", "rb") as f:
-        outcome, result = pickle.load(f)
-    assert outcome == "success" and result["status"] == "done" and result["state"] == "resume"
+    out, err = follower.communicate(timeout=120)
+    assert follower.returncode == 0, out + err
+    assert "done     Hopper-v5__TD3__1  final score" in out and "(resumed)" in out
+    assert "done     Hopper-v5__TD3__2  final score" in out
+    assert "2 done (1 resumed, 0 rerun after a failure)" in out
