@@ -38,7 +38,7 @@ LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_
                      "SUSPENDED", "RESIZING", "PREEMPTED", "SIGNALING", "STAGE_OUT"}
 
 # The paper's rows: name -> (script, the flags that differ from the script's defaults). The name is each run's
-# --exp-name, which scripts/summarize_runs.py groups by.
+# --exp-name, which scripts/report.py groups by.
 FIG8_VALUES = ("0.1", "0.3", "0.5", "0.7")
 VARIANTS = {
     # Table 1 (2M steps, the scripts' default budget for TD3)
@@ -121,6 +121,11 @@ def read_final(run_dir):
         return json.load(f)
 
 
+def pid_path(name):
+    """Where a running job keeps its script's pid (the local sweep stops a run through it)."""
+    return LOGS / f"{name}.pid"
+
+
 def log_tail(path, lines=15):
     try:
         with open(path, errors="replace") as f:
@@ -178,7 +183,7 @@ class RunJob(submitit.helpers.Checkpointable):
             self._proc = subprocess.Popen(command, cwd=self.cwd, env=self.child_env(), stdout=log,
                                           stderr=subprocess.STDOUT,
                                           preexec_fn=lambda: signal.signal(usr_sig, signal.SIG_IGN))
-            pid_file = Path(self.log).with_suffix(".pid")
+            pid_file = pid_path(self.name)
             pid_file.write_text(str(self._proc.pid))  # the local sweep stops a run through this on Ctrl-C
             try:
                 # poll rather than wait(): submitit's signal handler (checkpoint) must be able to reap the child
@@ -324,7 +329,7 @@ def live_jobs(names):
     live = {}
     slurm = {n: m["job_id"] for n, m in markers.items() if m["executor"] == "slurm"}
     for name, m in markers.items():
-        if m["executor"] == "local" and m["host"] == socket.gethostname() and pid_alive(int(m["job_id"])):
+        if m["executor"] == "local" and m["host"] == socket.gethostname() and submitit_alive(int(m["job_id"])):
             live[name] = f"running in another sweep on this machine (pid {m['job_id']})"
     if slurm:
         states = slurm_states(sorted(set(slurm.values())))
@@ -334,14 +339,18 @@ def live_jobs(names):
     return live
 
 
-def pid_alive(pid):
+def submitit_alive(pid):
+    """Whether pid is a live submitit process (a local job's controller), not a later process given its pid."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return b"submitit" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
         return False
-    except PermissionError:
+    except OSError:  # no /proc: trust the pid alone
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
         return True
-    return True
 
 
 def slurm_states(job_ids):
@@ -422,11 +431,10 @@ def submit_local(executor, job):
     return submitted
 
 
-def stop_local(running):
-    for job in running.values():
-        pid_file = Path(job.log).with_suffix(".pid")
+def stop_local(names):
+    for name in names:
         try:
-            os.kill(int(pid_file.read_text()), signal.SIGTERM)  # the script writes a checkpoint and exits 75
+            os.kill(int(pid_path(name).read_text()), signal.SIGTERM)  # the script writes a checkpoint, exits 75
         except (FileNotFoundError, ValueError, ProcessLookupError):
             pass  # not started yet, or already finished
 
@@ -464,12 +472,16 @@ class Progress:
         self.bar.close()
 
 
+def report_done(jobs, progress):
+    """Reports and drops the finished ones of jobs = {name: (run, how, submitit job)}."""
+    for name in [n for n, (_, _, job) in jobs.items() if job.done()]:
+        run, how, job = jobs.pop(name)
+        progress.finished(run, how, *outcome(job))
+
+
 def wait_for(jobs, progress, poll_s=1.0):
-    """Polls the submitted jobs until all are done, reporting each; jobs: {name: (run, how, job, run_job)}."""
     while jobs:
-        for name in [n for n, (_, _, job, _) in jobs.items() if job.done()]:
-            run, how, job, run_job = jobs.pop(name)
-            progress.finished(run, how, *outcome(job))
+        report_done(jobs, progress)
         if jobs:
             time.sleep(poll_s)
 
@@ -484,15 +496,13 @@ def execute_local(args, executor, todo, progress):
                 run, how = pending.pop(0)
                 run_job = RunJob(run.name, run.command(args.checkpoint_frequency, args.extra), Path.cwd(),
                                  LOGS / f"{run.name}.log", env)
-                running[run.name] = (run, how, submit_local(executor, run_job), run_job)
-            for name in [n for n, (_, _, job, _) in running.items() if job.done()]:
-                run, how, job, run_job = running.pop(name)
-                progress.finished(run, how, *outcome(job))
+                running[run.name] = (run, how, submit_local(executor, run_job))
+            report_done(running, progress)
             time.sleep(0.5)
     except KeyboardInterrupt:
         progress.bar.write(f"interrupted: stopping {len(running)} running runs with a checkpoint "
                            f"({len(pending)} not started)")
-        stop_local({n: rj for n, (_, _, _, rj) in running.items()})
+        stop_local(running)
         wait_for(running, progress)
         return pending
     return []
@@ -512,7 +522,7 @@ def execute_slurm(args, executor, todo, progress):
     if args.no_wait:
         return []
     try:
-        wait_for({run.name: (run, how, job, rj) for (run, how), job, rj in zip(todo, jobs, run_jobs)}, progress)
+        wait_for({run.name: (run, how, job) for (run, how), job in zip(todo, jobs)}, progress)
     except KeyboardInterrupt:
         progress.bar.write(f"stopped waiting: the array {array_id} keeps running; rerun this command to follow it")
     return []

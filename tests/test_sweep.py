@@ -174,11 +174,11 @@ def read_final(run_dir):
 def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_path):
     runs = tmp_path / "runs"
     # seed -1 fails (the script refuses it) before it makes a folder
-    first = [*TINY_SWEEP, "--seeds", "1", "2", "3", "-1", "--jobs", "2", "--", *TINY_EXTRA]
+    first = [*TINY_SWEEP, "--seeds", "1", "2", "-1", "--jobs", "2", "--", *TINY_EXTRA]
     proc = run_sweep(first, tmp_path)
     # a failed run stops no other, and the summary shows the end of its log
     assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "3 done" in proc.stdout and "1 failed" in proc.stdout
+    assert "2 done" in proc.stdout and "1 failed" in proc.stdout
     score = read_final(runs / "Hopper-v5__TD3__1")["final_score"]
     assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in proc.stdout
     assert "failed: Hopper-v5__TD3__-1" in proc.stdout and "    error: --seed must lie in" in proc.stdout
@@ -186,29 +186,31 @@ def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_
     assert "fresh, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
 
     # seed 1 unfinished (its checkpoint, no final.json); seed 2 failed before its first checkpoint (a folder
-    # with logs only); seed 3 done
+    # with logs only)
     (runs / "Hopper-v5__TD3__1" / "final.json").unlink()
     for name in ("final.json", "checkpoint.pt"):
         (runs / "Hopper-v5__TD3__2" / name).unlink()
     failed_files = sorted(p.name for p in (runs / "Hopper-v5__TD3__2").iterdir())
-    done_mtime = (runs / "Hopper-v5__TD3__3" / "final.json").stat().st_mtime
 
-    again = [*TINY_SWEEP, "--seeds", "1", "2", "3", "--jobs", "2", "--", *TINY_EXTRA, "--total-timesteps", "300"]
+    again = [*TINY_SWEEP, "--seeds", "1", "2", "--jobs", "2", "--", *TINY_EXTRA, "--total-timesteps", "300"]
     dry = run_sweep(again, tmp_path, dry_run=True)
     assert "# resume: Hopper-v5__TD3__1" in dry.stdout and "--resume runs/Hopper-v5__TD3__1" in dry.stdout
     assert "# rerun, moving the failed runs/Hopper-v5__TD3__2 to runs/Hopper-v5__TD3__2.failed-1" in dry.stdout
-    assert "# done: runs/Hopper-v5__TD3__3" in dry.stdout
     assert not (runs / "Hopper-v5__TD3__2.failed-1").exists()  # a dry run changes nothing
 
     proc = run_sweep(again, tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "2 done (1 resumed, 1 rerun after a failure), 1 already done, 0 failed" in proc.stdout
+    assert "2 done (1 resumed, 1 rerun after a failure), 0 already done, 0 failed" in proc.stdout
     assert "(resumed)" in next(line for line in proc.stdout.splitlines() if "Hopper-v5__TD3__1" in line)
     assert read_final(runs / "Hopper-v5__TD3__1")["global_step"] == 300  # continued to the grown budget
     assert read_final(runs / "Hopper-v5__TD3__2")["global_step"] == 300
     assert sorted(p.name for p in (runs / "Hopper-v5__TD3__2.failed-1").iterdir()) == failed_files  # kept
-    assert (runs / "Hopper-v5__TD3__3" / "final.json").stat().st_mtime == done_mtime  # not run again
     assert "--resume runs/Hopper-v5__TD3__1" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+
+    mtimes = [(runs / f"Hopper-v5__TD3__{seed}" / "final.json").stat().st_mtime for seed in (1, 2)]
+    proc = run_sweep(again, tmp_path)
+    assert proc.returncode == 0 and "0 done (0 resumed, 0 rerun after a failure), 2 already done" in proc.stdout
+    assert [(runs / f"Hopper-v5__TD3__{seed}" / "final.json").stat().st_mtime for seed in (1, 2)] == mtimes
 
 
 def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_them(tmp_path):
@@ -233,11 +235,19 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
 def test_a_run_another_sweep_is_running_is_left_alone(tmp_path):
     logs = tmp_path / "runs" / "sweep"
     logs.mkdir(parents=True)
-    (logs / "Hopper-v5__TD3__1.job").write_text(json.dumps(
-        {"executor": "local", "job_id": str(os.getpid()), "host": os.uname().nodename}))
-    proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2"], tmp_path, dry_run=True)
-    assert f"# running in another sweep on this machine (pid {os.getpid()}): Hopper-v5__TD3__1" in proc.stdout
-    assert "# new: Hopper-v5__TD3__2" in proc.stdout
+    # a live process that looks like a local job's controller; a pid above any pid_max (no such process);
+    # a live process that is no controller (the job's pid, reused)
+    controller = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "submitit.local._local"])
+    try:
+        for seed, pid in [(1, controller.pid), (2, 2**22 + 1), (3, os.getpid())]:
+            (logs / f"Hopper-v5__TD3__{seed}.job").write_text(json.dumps(
+                {"executor": "local", "job_id": str(pid), "host": os.uname().nodename}))
+        proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3"], tmp_path, dry_run=True)
+    finally:
+        controller.kill()
+        controller.wait()
+    assert f"# running in another sweep on this machine (pid {controller.pid}): Hopper-v5__TD3__1" in proc.stdout
+    assert "# new: Hopper-v5__TD3__2" in proc.stdout and "# new: Hopper-v5__TD3__3" in proc.stdout
 
 
 # ---------------------------------------------------------------------------------------------------------------
