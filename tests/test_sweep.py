@@ -158,6 +158,24 @@ def test_local_runs_split_the_cores(monkeypatch):
         assert env["OMP_NUM_THREADS"] == threads
 
 
+@pytest.mark.parametrize("visible", ["0", None])
+def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible):
+    """submitit's local executor sets CUDA_VISIBLE_DEVICES="" (no GPU) for every job; the sweep's runs get the
+    sweep's own value back, so on a GPU machine they train on the GPU."""
+    monkeypatch.chdir(tmp_path)
+    if visible is None:
+        monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    else:
+        monkeypatch.setenv("CUDA_VISIBLE_DEVICES", visible)
+    args = SimpleNamespace(executor="local", jobs=1)
+    sweep.LOGS.mkdir(parents=True)
+    show = [sys.executable, "-c", "import os; print('seen:', os.environ.get('CUDA_VISIBLE_DEVICES'))"]
+    job = sweep.RunJob("x", show, tmp_path, sweep.LOGS / "x.log", sweep.job_env(args))
+    with pytest.raises(Exception, match="without writing final.json"):  # the command is no training script
+        sweep.submit_local(sweep.make_executor(args), job).result()
+    assert f"seen: {visible}" in (sweep.LOGS / "x.log").read_text()
+
+
 def test_slurm_time_limits_read_as_minutes():
     assert [sweep.parse_time(t) for t in ("90", "1:30", "12:00:00", "2-00", "1-01:30", "1-00:00:59")] == \
         [90, 1, 720, 2880, 1530, 1440]
