@@ -34,8 +34,9 @@ EXIT_REQUEUE = 75  # a script stopped by SIGTERM exits with this after writing i
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
 SLURM_SIGNAL_DELAY_S = 120  # Slurm warns the job this long before its time limit (> STOP_TIMEOUT_S)
 SLURM_MAX_REQUEUES = 20  # time-limit requeues per run: a 2M-step run may need several --time slots
+# sacct states of a job that will still run (PREEMPTED is final: a requeued job shows REQUEUED, then PENDING)
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "CONFIGURING", "COMPLETING",
-                     "SUSPENDED", "RESIZING", "PREEMPTED", "SIGNALING", "STAGE_OUT"}
+                     "SUSPENDED", "RESIZING", "SIGNALING", "STAGE_OUT"}
 
 # The paper's rows: name -> (script, the flags that differ from the script's defaults). The name is each run's
 # --exp-name, which scripts/report.py groups by.
