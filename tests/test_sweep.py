@@ -233,12 +233,13 @@ def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_
 def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_them(tmp_path):
     args = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA, "--total-timesteps", "100000", "--eval-frequency", "50000"]
     runs = tmp_path / "runs"
+    # its own process group, as a terminal's foreground job: Ctrl-C sends SIGINT to every process in it
     proc = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=subprocess_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     while not (runs / "Hopper-v5__TD3__1" / "checkpoint.pt").exists():  # the first at step 100
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == sweep.EXIT_REQUEUE, out + err
     assert "stopped  Hopper-v5__TD3__1" in out and "Traceback" not in err
