@@ -539,8 +539,13 @@ def display(command):
     return shlex.join(shown)
 
 
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 1, as every other bad input
+        raise UsageError(message)
+
+
 def parse(argv):
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="variants: " + ", ".join(f"{n} ({s}{' ' if f else ''}{' '.join(f)})" for n, (s, f) in VARIANTS.items()))
     grid = parser.add_argument_group("the grid")

@@ -130,6 +130,8 @@ def test_with_a_table_env_ids_seeds_and_variants_narrow_the_grid():
     (["--script", "aeq_td3.py", "--variants", "TD3"], "needs --variants and --env-ids"),
     (["--table", "3", "--fig", "8"], "exactly one of"),
     (["--table", "3", "--jobs", "0"], "--jobs must be positive"),
+    (["--table", "3", "--jobs", "two"], "argument --jobs: invalid int value"),
+    (["--table", "3", "--executor", "pbs"], "argument --executor: invalid choice"),
     (["--table", "3", "--partition", "gpu"], "--partition is for --executor slurm"),
     (["--table", "3", "--executor", "slurm", "--time", "1:2:3:4"], "--time"),
     (["--table", "3", "--", "--seed", "3"], "--seed is set by the sweep"),
