@@ -43,6 +43,49 @@ def test_output_shape_and_matches_per_critic_reference(algo):
         torch.testing.assert_close(out[:, i], ref(x).squeeze(-1), rtol=1e-5, atol=1e-5)
 
 
+def test_gradients_match_per_critic_reference(algo):
+    # the hand-written backward against autograd through N separate nn.Linear stacks: every weight and bias,
+    # and the observations and actions (the actor's update differentiates through the actions)
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM)
+    obs, act = inputs()
+    g = torch.Generator().manual_seed(1)
+    upstream = torch.randn(16, N, generator=g)  # a different weight per row and critic
+    obs_e, act_e = obs.clone().requires_grad_(), act.clone().requires_grad_()
+    (ens(obs_e, act_e) * upstream).sum().backward()
+    refs = reference_critics(ens)
+    obs_r, act_r = obs.clone().requires_grad_(), act.clone().requires_grad_()
+    x = torch.cat([obs_r, act_r], dim=-1)
+    sum((ref(x).squeeze(-1) * upstream[:, i]).sum() for i, ref in enumerate(refs)).backward()
+    for k, (w, b) in enumerate(zip(ens.weights, ens.biases)):
+        for i, ref in enumerate(refs):
+            lin = ref[2 * k]
+            torch.testing.assert_close(w.grad[i], lin.weight.grad.T, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(b.grad[i].reshape(-1), lin.bias.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(obs_e.grad, obs_r.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(act_e.grad, act_r.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_backward_passes_gradcheck(algo):
+    # finite differences in float64 on a small ensemble, for every input, and for the inputs alone (the actor's
+    # update, critics frozen) and the parameters alone (the critics' update)
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(3, 4, 2, hidden=5).double()
+    obs = torch.randn(6, 4, dtype=torch.float64)
+    act = torch.rand(6, 2, dtype=torch.float64) * 2 - 1
+    params = [*ens.weights, *ens.biases]
+
+    def f(obs, act, *ps):
+        w, b = ps[:3], ps[3:]
+        return algo.EnsembleMLP.apply(obs, act, w[0], b[0], w[1], b[1], w[2], b[2])
+
+    for wanted in ("all", "inputs", "params"):
+        tensors = [obs.clone(), act.clone(), *[p.detach().clone() for p in params]]
+        for j, t in enumerate(tensors):
+            t.requires_grad_(wanted == "all" or (wanted == "inputs") == (j < 2))
+        assert torch.autograd.gradcheck(f, tensors)
+
+
 def test_critics_are_independent_at_init(algo):
     torch.manual_seed(0)
     ens = algo.CriticEnsemble(N, OBS_DIM, ACT_DIM)
