@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import aeq_td3  # noqa: E402
@@ -171,10 +172,10 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
 class Runner:
     """One variant's env, replay buffer, agent and current observation, persisting across rounds."""
 
-    def __init__(self, impl, num_q, device, seed, prefill, buffer_size, compile_mode=None):
+    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None):
         self.name = impl + (f"+compile({compile_mode})" if compile_mode else "")
         self.impl, self.num_q = impl, num_q
-        self.args = Args(num_q=num_q, seed=seed, buffer_size=buffer_size)
+        self.args = Args(num_q=num_q, q_target=q_target, seed=seed, buffer_size=buffer_size)
         torch.manual_seed(seed)
         self.env = make_env(ENV_ID, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
@@ -213,6 +214,59 @@ class Runner:
         if device.type == "cuda":
             torch.cuda.synchronize()
         return steps / (time.perf_counter() - start)
+
+
+def matmul_flops(fn):
+    """The matmul FLOPs (mm, addmm, bmm, baddbmm; 2 per multiply-add) that fn() runs, by torch.utils.flop_counter."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+class BmmPeak:
+    """The fp32 matmul peak a step is measured against: GFLOP/s of a bare bmm on the shapes of the ensemble's
+    hidden layer, [N, B, hidden] x [N, hidden, hidden], the step's largest matmul."""
+
+    def __init__(self, num_q, device, batch=256, hidden=256, gflop_per_call=10.0):
+        self.a = torch.randn(num_q, batch, hidden, device=device)
+        self.w = torch.randn(num_q, hidden, hidden, device=device)
+        self.out = torch.empty(num_q, batch, hidden, device=device)
+        self.flops = 2 * num_q * batch * hidden * hidden
+        self.calls = max(1, round(gflop_per_call * 1e9 / self.flops))  # about 0.1 s per round at 100 GFLOP/s
+        self.sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+
+    def __call__(self):
+        self.sync()
+        start = time.perf_counter()
+        for _ in range(self.calls):
+            torch.bmm(self.a, self.w, out=self.out)
+        self.sync()
+        return self.calls * self.flops / (time.perf_counter() - start) / 1e9
+
+
+def roofline(sps, flops_per_step, peak_gflops):
+    """Steps/s against the limit of doing nothing but the step's matmuls at the bmm peak."""
+    limit = peak_gflops * 1e9 / flops_per_step
+    return {"fraction_of_limit": sps / limit, "ms_outside_matmuls": 1e3 / sps - 1e3 / limit}
+
+
+def print_roofline(rows, unit):
+    print(f"\nRoofline: matmul FLOPs per {unit} (torch.utils.flop_counter over the ensemble's {unit}s), against a "
+          "bare bmm on [N, 256, 256] x [N, 256, 256] timed in the same rounds (median); the limit is the "
+          f"{unit}s/s of nothing but those FLOPs at that rate:\n")
+    print(f"| configuration | matmul GFLOP/{unit} | bmm GFLOP/s | limit {unit}s/s | ensemble: % of limit | "
+          f"ensemble: ms/{unit} outside matmuls | loop: % of limit | loop: ms/{unit} outside matmuls |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, row in rows:
+        e, lp = row["ensemble_roofline"], row["loop_roofline"]
+        print(f"| {name} | {row['matmul_gflop_per_step']:.3f} | {row['bmm_peak_gflops']:.0f} | {row['limit_sps']:.1f} | "
+              f"{100 * e['fraction_of_limit']:.0f}% | {e['ms_outside_matmuls']:.2f} | "
+              f"{100 * lp['fraction_of_limit']:.0f}% | {lp['ms_outside_matmuls']:.2f} |")
+
+
+def td3_target(num_q):
+    """N = 2 is TD3 itself (clipped double Q, the min of two); larger ensembles use AEQ's target."""
+    return "min" if num_q == 2 else "aeq"
 
 
 def interleaved(funcs, rounds, warmup, progress=False):
@@ -304,25 +358,30 @@ def main(argv=None):
 
     print(f"machine: {machine()}, device {device}")
     for n in args.num_q:  # the ratio must compare equal work: raises if the two disagree
-        compare_updates(num_q=n, q_target="aeq" if n > 1 else "mean", device=device)
+        compare_updates(num_q=n, q_target=td3_target(n), device=device)
     print(f"check: LoopAEQTD3 and AEQTD3 agree (targets, losses, weights after one update) for N in {args.num_q}")
 
     impls = ["ensemble", "loop"] + (["compile"] if args.compile else [])
-    runners = []
+    runners, peaks, flops = [], [], []
     for n in args.num_q:
         for impl in impls:
-            if impl == "compile":
-                runners.append(Runner("ensemble", n, device, args.seed, args.prefill, args.buffer_size, args.compile))
-            else:
-                runners.append(Runner(impl, n, device, args.seed, args.prefill, args.buffer_size))
+            compile_mode = args.compile if impl == "compile" else None
+            runners.append(Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
+                                  args.prefill, args.buffer_size, compile_mode))
+        # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
+        flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
+        peaks.append(BmmPeak(n, device))
+    funcs = [lambda r=r: r.run(args.steps) for r in runners] + peaks
+    names = [f"{r.name} N={r.num_q}" for r in runners] + [f"bmm GFLOP/s N={n}" for n in args.num_q]
     t0 = time.perf_counter()
-    print("steps/s per round, in the order " + ", ".join(f"{r.name} N={r.num_q}" for r in runners), file=sys.stderr)
-    sps = interleaved([lambda r=r: r.run(args.steps) for r in runners], args.rounds, warmup=1, progress=True)
+    print("steps/s per round, in the order " + ", ".join(names), file=sys.stderr)
+    measured = interleaved(funcs, args.rounds, warmup=1, progress=True)
+    sps, peak_all = measured[:len(runners)], measured[len(runners):]
     elapsed = time.perf_counter() - t0
 
     print(f"\nLearning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
-          f"target update every 2nd step), median of {args.rounds} interleaved rounds of {args.steps} steps "
-          f"after {args.prefill} random prefill steps ({elapsed:.0f} s):\n")
+          f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
+          f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps ({elapsed:.0f} s):\n")
     head = "| N | ensemble SPS | loop SPS | ensemble / loop |" + (" compiled SPS | compiled / ensemble |" if args.compile else "")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
@@ -331,14 +390,19 @@ def main(argv=None):
     for j, n in enumerate(args.num_q):
         block = sps[j * len(impls):(j + 1) * len(impls)]
         med = [statistics.median(b) for b in block]
-        row = {"num_q": n, "ensemble_sps": med[0], "loop_sps": med[1], "ratio": med[0] / med[1],
-               "ensemble_all": block[0], "loop_all": block[1]}
+        peak = statistics.median(peak_all[j])
+        row = {"num_q": n, "q_target": td3_target(n), "ensemble_sps": med[0], "loop_sps": med[1],
+               "ratio": med[0] / med[1], "ensemble_all": block[0], "loop_all": block[1],
+               "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[j],
+               "limit_sps": peak * 1e9 / flops[j],
+               "ensemble_roofline": roofline(med[0], flops[j], peak), "loop_roofline": roofline(med[1], flops[j], peak)}
         line = f"| {n} | {med[0]:.0f} | {med[1]:.0f} | {med[0] / med[1]:.2f}x |"
         if args.compile:
             row.update(compiled_sps=med[2], compiled_ratio=med[2] / med[0], compiled_all=block[2])
             line += f" {med[2]:.0f} | {med[2] / med[0]:.2f}x |"
         print(line)
         results["sps"].append(row)
+    print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]], "step")
 
     if args.sample_rounds > 0:
         rows = bench_sample(args, device)
