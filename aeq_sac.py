@@ -206,10 +206,69 @@ def default_target_entropy(env_id, act_dim):
     return TARGET_ENTROPY.get(name, -float(act_dim))
 
 
+def relu_backward_(grad, out):
+    """ReLU's backward in place: zero `grad` where the ReLU output `out` is 0 (autograd's rule, without a new tensor)."""
+    return torch.ops.aten.threshold_backward(grad, out, 0, grad_input=grad)
+
+
+class EnsembleMLP(torch.autograd.Function):
+    """relu(x W1 + b1) -> relu(. W2 + b2) -> . W3 + b3 for N critics at once, x = [obs, actions]: [B, in] -> [N, B, 1].
+
+    The backward is autograd's chain rule written out, with fewer passes over the [N, B, hidden] activations,
+    which take half the step's time on a CPU (benchmarks/speed.py): bias and ReLU in one in-place pass, ReLU's
+    backward overwriting its gradient, the last layer's input gradient a broadcast product instead of a K = 1
+    matmul, and no gradient for `obs` or the weights unless asked for.
+    """
+
+    @staticmethod
+    def forward(ctx, obs, actions, w1, b1, w2, b2, w3, b3):
+        x = torch.cat([obs, actions], dim=-1).expand(w1.shape[0], -1, -1)  # [N, B, in], a view: no copy per critic
+        # _add_relu_: bias add and ReLU in one pass over the matmul's output (the same values as relu(x W + b))
+        h1 = torch.ops.aten._add_relu_(torch.bmm(x, w1), b1)
+        h2 = torch.ops.aten._add_relu_(torch.bmm(h1, w2), b2)
+        ctx.save_for_backward(x, w1, h1, w2, h2, w3)
+        ctx.obs_dim = obs.shape[-1]
+        return torch.baddbmm(b3, h2, w3)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_q):
+        x, w1, h1, w2, h2, w3 = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        grads = [None] * 8
+        if need[6]:
+            grads[6] = torch.bmm(h2.transpose(1, 2), grad_q)
+        if need[7]:
+            grads[7] = grad_q.sum(dim=1, keepdim=True)
+        if not any(need[:6]):
+            return tuple(grads)
+        grad_z2 = relu_backward_(grad_q * w3.transpose(1, 2), h2)  # dL/d(h1 W2 + b2), [N, B, hidden]
+        if need[4]:
+            grads[4] = torch.bmm(h1.transpose(1, 2), grad_z2)
+        if need[5]:
+            grads[5] = grad_z2.sum(dim=1, keepdim=True)
+        if not any(need[:4]):
+            return tuple(grads)
+        grad_z1 = relu_backward_(torch.bmm(grad_z2, w2.transpose(1, 2)), h1)  # dL/d(x W1 + b1)
+        if need[2]:
+            grads[2] = torch.bmm(x.transpose(1, 2), grad_z1)
+        if need[3]:
+            grads[3] = grad_z1.sum(dim=1, keepdim=True)
+        # the inputs are shared by all critics, so their gradient sums over N; only the parts asked for
+        # (the actor's update needs the actions' alone)
+        d = ctx.obs_dim
+        if need[0]:
+            grads[0] = torch.bmm(grad_z1, w1[:, :d].transpose(1, 2)).sum(dim=0)
+        if need[1]:
+            grads[1] = torch.bmm(grad_z1, w1[:, d:].transpose(1, 2)).sum(dim=0)
+        return tuple(grads)
+
+
 class CriticEnsemble(nn.Module):
     """N independent 256-256 Q-networks with stacked parameters, evaluated with batched matmuls.
 
-    forward(obs, actions) returns [B, N]: column i is critic i's Q(s, a).
+    forward(obs, actions) returns [B, N]: column i is critic i's Q(s, a). Layer k of critic i is
+    `weights[k][i]` ([in, out]) and `biases[k][i]` ([1, out]).
     """
 
     def __init__(self, num_q, obs_dim, act_dim, hidden=256):
@@ -224,11 +283,8 @@ class CriticEnsemble(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(num_q, 1, fan_out).uniform_(-bound, bound)))
 
     def forward(self, obs, actions):
-        x = torch.cat([obs, actions], dim=-1)  # [B, in], shared by all critics
-        x = F.relu(torch.matmul(x, self.weights[0]) + self.biases[0])  # broadcast to [N, B, hidden]
-        x = F.relu(torch.baddbmm(self.biases[1], x, self.weights[1]))
-        x = torch.baddbmm(self.biases[2], x, self.weights[2])  # [N, B, 1]
-        return x.squeeze(-1).T
+        (w1, w2, w3), (b1, b2, b3) = self.weights, self.biases
+        return EnsembleMLP.apply(obs, actions, w1, b1, w2, b2, w3, b3).squeeze(-1).T  # [N, B, 1] -> [B, N]
 
 
 class Batch(NamedTuple):

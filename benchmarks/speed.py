@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
+import aeq_sac  # noqa: E402
 import aeq_td3  # noqa: E402
 from aeq_td3 import Actor, Args, Batch, ReplayBuffer, ensemble_target, make_env, step_env  # noqa: E402
 
@@ -114,16 +115,160 @@ class LoopAEQTD3:
                 tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
 
 
+class LoopAEQSAC:
+    """The AEQ-SAC baseline: aeq_sac.AEQSAC's updates with the structure of the authors' AEQ-SAC (REDQ's code,
+    gxywy/AEQ): N critic modules, N target copies and N Adam optimizers, Python loops over the critics for the
+    target, the Q predictions and the policy's mean-of-N loss, a per-parameter loop for the soft update. The
+    mathematics and the order of random draws are AEQSAC's, and alpha stays a device tensor in both (REDQ reads it
+    back with .item() at every update, which costs nothing on a CPU), so a ratio compares the critic structure."""
+
+    def __init__(self, args: aeq_sac.Args, obs_dim, act_dim, action_low, action_high, device):
+        self.args = args
+        self.actor = aeq_sac.Actor(obs_dim, act_dim, action_low, action_high).to(device)
+        self.critics = [LoopCritic(obs_dim, act_dim).to(device) for _ in range(args.num_q)]
+        self.critic_targets = [copy.deepcopy(c).requires_grad_(False) for c in self.critics]
+        self.critic_optimizers = [torch.optim.Adam(c.parameters(), lr=args.learning_rate) for c in self.critics]
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate)
+        self.log_alpha = torch.zeros((), device=device, requires_grad=True)  # autotuned, from alpha = 1 as AEQSAC
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.learning_rate)
+        self.target_entropy = aeq_sac.default_target_entropy(args.env_id, act_dim)
+
+    def update_critics(self, data: Batch):
+        args = self.args
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            next_actions, next_log_prob, _ = self.actor.get_action(data.next_obs)
+            next_q = torch.stack([t(data.next_obs, next_actions) for t in self.critic_targets], dim=1)  # [B, N]
+            target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
+                                           args.num_min)
+            next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * (target_value - alpha * next_log_prob)
+        q_list = [c(data.obs, data.actions) for c in self.critics]
+        qf_loss = sum(F.mse_loss(q, next_q_value) for q in q_list)
+        for opt in self.critic_optimizers:
+            opt.zero_grad(set_to_none=True)
+        qf_loss.backward()
+        for opt in self.critic_optimizers:
+            opt.step()
+        q_values = torch.stack(q_list, dim=1).detach()
+        ensemble_mean = next_q.mean(dim=1)
+        return {
+            "losses/qf_loss": qf_loss.detach(),
+            "losses/qf_values": q_values.mean(),
+            "aeq/ensemble_mean_q": ensemble_mean.mean(),
+            "aeq/uncertainty": next_q.std(dim=1).mean() if args.num_q > 1 else next_q.new_zeros(()),
+            "aeq/familiarity": data.familiarity.mean(),
+            "aeq/penalty": (ensemble_mean - target_value).mean(),
+        }
+
+    def update_actor_and_alpha(self, data: Batch):
+        actions, log_prob, _ = self.actor.get_action(data.obs)
+        for c in self.critics:
+            c.requires_grad_(False)
+        q_mean = torch.stack([c(data.obs, actions) for c in self.critics], dim=1).mean(dim=1)
+        for c in self.critics:
+            c.requires_grad_(True)
+        actor_loss = (self.log_alpha.detach().exp() * log_prob - q_mean).mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        self.alpha_optimizer.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_optimizer.step()
+        return {"losses/actor_loss": actor_loss.detach(), "charts/policy_entropy": -log_prob.detach().mean(),
+                "losses/alpha_loss": alpha_loss.detach(), "losses/alpha": self.log_alpha.detach().exp()}
+
+    @torch.no_grad()
+    def update_targets(self):
+        tau = self.args.tau
+        for net, target in zip(self.critics, self.critic_targets):
+            for p, tp in zip(net.parameters(), target.parameters()):
+                tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
+
+
+def sac_learning_step(agent, rb, batch_size, utd_ratio, policy_frequency):
+    """aeq_sac.train's updates after one environment step: G critic updates on fresh batches, the policy and
+    alpha at every policy_frequency-th and at the last, the targets after each."""
+    for update in range(utd_ratio):
+        data = rb.sample(batch_size)
+        agent.update_critics(data)
+        if (update + 1) % policy_frequency == 0 or update == utd_ratio - 1:
+            agent.update_actor_and_alpha(data)
+        agent.update_targets()
+
+
+def compare_sac_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, device="cpu", atol=1e-5,
+                        batch_size=256, utd_ratio=3):
+    """`utd_ratio` SAC updates (critics, policy and alpha at the last, targets) on LoopAEQSAC and AEQSAC from
+    the same weights, buffer and RNG state; the differences of the last update's statistics and of all weights."""
+    args = aeq_sac.Args(num_q=num_q, q_target=q_target, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
+    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
+    torch.manual_seed(seed)
+    loop = LoopAEQSAC(args, obs_dim, act_dim, low, high, device)
+    ens = aeq_sac.AEQSAC(args, obs_dim, act_dim, low, high, device)
+    copy_loop_to_ensemble(loop, ens)
+    outs = {}
+    for name, agent in (("loop", loop), ("ensemble", ens)):
+        torch.manual_seed(seed + 1)  # same batches and policy samples
+        rb = filled_test_buffer(batch_size, obs_dim, act_dim, device, seed)
+        sac_learning_step(agent, rb, batch_size, utd_ratio, utd_ratio)
+        data = rb.sample(batch_size)
+        torch.manual_seed(seed + 2)
+        stats = {**agent.update_critics(data), **agent.update_actor_and_alpha(data)}
+        outs[name] = {k: v.item() for k, v in stats.items()}
+        outs[name]["log_alpha"] = agent.log_alpha.item()
+    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
+    diffs.update(parameter_diffs(ens, loop, ["actor", "qf", "qf_target"]))
+    check_diffs(outs, diffs, atol, f"LoopAEQSAC and AEQSAC (N={num_q}, {q_target})")
+    return diffs
+
+
 @torch.no_grad()
-def copy_loop_to_ensemble(loop: LoopAEQTD3, ens: aeq_td3.AEQTD3):
-    """Gives `ens` the loop agent's actor, critics and targets (nn.Linear's [out, in] -> the ensemble's [in, out])."""
+def copy_critics(critics, ensemble):
+    """Stacks N LoopCritics into a CriticEnsemble (nn.Linear's [out, in] -> the ensemble's [in, out])."""
+    for k, name in enumerate(("l1", "l2", "l3")):
+        layers = [getattr(c, name) for c in critics]
+        ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
+        ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
+
+
+@torch.no_grad()
+def copy_loop_to_ensemble(loop, ens):
+    """Gives `ens` (AEQTD3 or AEQSAC) the loop agent's actor(s), critics and critic targets."""
     ens.actor.load_state_dict(loop.actor.state_dict())
-    ens.actor_target.load_state_dict(loop.actor_target.state_dict())
-    for critics, ensemble in ((loop.critics, ens.qf), (loop.critic_targets, ens.qf_target)):
-        for k, name in enumerate(("l1", "l2", "l3")):
-            layers = [getattr(c, name) for c in critics]
-            ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
-            ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
+    if hasattr(ens, "actor_target"):
+        ens.actor_target.load_state_dict(loop.actor_target.state_dict())
+    copy_critics(loop.critics, ens.qf)
+    copy_critics(loop.critic_targets, ens.qf_target)
+
+
+def filled_test_buffer(batch_size, obs_dim, act_dim, device, seed):
+    """A small buffer of random transitions, sampled a few times so that the familiarity is not zero."""
+    rb = ReplayBuffer(4 * batch_size, obs_dim, act_dim, device)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(rb.capacity):
+        rb.add(torch.randn(obs_dim, generator=g), torch.rand(act_dim, generator=g) * 2 - 1,
+               torch.randn((), generator=g), torch.randn(obs_dim, generator=g), bool(torch.rand((), generator=g) < 0.1))
+    for _ in range(3):
+        rb.sample(batch_size)
+    return rb
+
+
+def parameter_diffs(ens, loop, names):
+    """The largest difference per module between `ens`'s parameters and the loop agent's, stacked."""
+    check = copy.deepcopy(ens)
+    copy_loop_to_ensemble(loop, check)
+    return {name: max((pa - pb).abs().max().item() for pa, pb in zip(getattr(ens, name).parameters(),
+                                                                     getattr(check, name).parameters()))
+            for name in names}
+
+
+def check_diffs(outs, diffs, atol, what):
+    # the losses are sums over N critics of values of order 1..10, so compare them relative to their size
+    scale = {k: max(1.0, abs(outs["loop"][k])) for k in outs["loop"]}
+    bad = {k: d for k, d in diffs.items() if d > atol * scale.get(k, 1.0)}
+    if bad:
+        raise AssertionError(f"{what} disagree: {bad}")
 
 
 def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, device="cpu", atol=1e-5,
@@ -136,16 +281,7 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
     loop = LoopAEQTD3(args, obs_dim, act_dim, low, high, device)
     ens = aeq_td3.AEQTD3(args, obs_dim, act_dim, low, high, device)
     copy_loop_to_ensemble(loop, ens)
-    rb = ReplayBuffer(4 * batch_size, obs_dim, act_dim, device)
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(rb.capacity):
-        rb.add(torch.randn(obs_dim, generator=g), torch.rand(act_dim, generator=g) * 2 - 1,
-               torch.randn((), generator=g), torch.randn(obs_dim, generator=g), bool(torch.rand((), generator=g) < 0.1))
-    for _ in range(3):  # non-zero familiarity
-        rb.sample(batch_size)
-    data = rb.sample(batch_size)
-
-    diffs = {}
+    data = filled_test_buffer(batch_size, obs_dim, act_dim, device, seed).sample(batch_size)
     outs = {}
     for name, agent in (("loop", loop), ("ensemble", ens)):
         torch.manual_seed(seed + 1)  # same target-policy noise
@@ -153,19 +289,9 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
         actor_loss = agent.update_actor(data)
         agent.update_targets()
         outs[name] = {**{k: stats[k].item() for k in STAT_KEYS}, "actor_loss": actor_loss.item()}
-    for k in outs["loop"]:
-        diffs[k] = abs(outs["loop"][k] - outs["ensemble"][k])
-    check = copy.deepcopy(ens)  # the loop agent's updated weights, stacked, against the ensemble's own
-    copy_loop_to_ensemble(loop, check)
-    pairs = [("actor", ens.actor, check.actor), ("actor_target", ens.actor_target, check.actor_target),
-             ("critics", ens.qf, check.qf), ("critic_targets", ens.qf_target, check.qf_target)]
-    for name, a, b in pairs:
-        diffs[name] = max((pa - pb).abs().max().item() for pa, pb in zip(a.parameters(), b.parameters()))
-    # the losses are sums over N critics of values of order 1..10, so compare them relative to their size
-    scale = {k: max(1.0, abs(outs["loop"][k])) for k in outs["loop"]}
-    bad = {k: d for k, d in diffs.items() if d > atol * scale.get(k, 1.0)}
-    if bad:
-        raise AssertionError(f"LoopAEQTD3 and AEQTD3 disagree (N={num_q}, {q_target}): {bad}")
+    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
+    diffs.update(parameter_diffs(ens, loop, ["actor", "actor_target", "qf", "qf_target"]))
+    check_diffs(outs, diffs, atol, f"LoopAEQTD3 and AEQTD3 (N={num_q}, {q_target})")
     return diffs
 
 
@@ -216,6 +342,41 @@ class Runner:
         return steps / (time.perf_counter() - start)
 
 
+class SACRunner:
+    """Runner's counterpart for AEQ-SAC: one variant's env, buffer and agent; a step is one environment step and
+    its G updates."""
+
+    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size):
+        self.name, self.num_q = f"sac-{impl}", num_q
+        self.args = aeq_sac.Args(num_q=num_q, utd_ratio=utd_ratio, policy_frequency=utd_ratio, seed=seed,
+                                 buffer_size=buffer_size)
+        torch.manual_seed(seed)
+        self.env = make_env(ENV_ID, seed)()
+        obs_dim = int(np.prod(self.env.observation_space.shape))
+        act_dim = int(np.prod(self.env.action_space.shape))
+        cls = aeq_sac.AEQSAC if impl == "ensemble" else LoopAEQSAC
+        self.agent = cls(self.args, obs_dim, act_dim, self.env.action_space.low, self.env.action_space.high, device)
+        self.rb = ReplayBuffer(buffer_size, obs_dim, act_dim, device)
+        self.device = device
+        self.obs, _ = self.env.reset(seed=seed)
+        for _ in range(prefill):
+            self.obs, _ = step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+
+    def run(self, steps):
+        """`steps` learning-phase environment steps of aeq_sac.train (act, env step, G updates), minus logging.
+        Returns environment steps per second."""
+        agent, args, device = self.agent, self.args, self.device
+        start = time.perf_counter()
+        for _ in range(steps):
+            with torch.no_grad():
+                action, _, _ = agent.actor.get_action(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])
+            self.obs, _ = step_env(self.env, self.obs, action[0].cpu().numpy(), self.rb)
+            sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        return steps / (time.perf_counter() - start)
+
+
 def matmul_flops(fn):
     """The matmul FLOPs (mm, addmm, bmm, baddbmm; 2 per multiply-add) that fn() runs, by torch.utils.flop_counter."""
     with FlopCounterMode(display=False) as counter:
@@ -250,18 +411,18 @@ def roofline(sps, flops_per_step, peak_gflops):
     return {"fraction_of_limit": sps / limit, "ms_outside_matmuls": 1e3 / sps - 1e3 / limit}
 
 
-def print_roofline(rows, unit):
-    print(f"\nRoofline: matmul FLOPs per {unit} (torch.utils.flop_counter over the ensemble's {unit}s), against a "
-          "bare bmm on [N, 256, 256] x [N, 256, 256] timed in the same rounds (median); the limit is the "
-          f"{unit}s/s of nothing but those FLOPs at that rate:\n")
-    print(f"| configuration | matmul GFLOP/{unit} | bmm GFLOP/s | limit {unit}s/s | ensemble: % of limit | "
-          f"ensemble: ms/{unit} outside matmuls | loop: % of limit | loop: ms/{unit} outside matmuls |")
+def print_roofline(rows):
+    print("\nRoofline per environment step (TD3: one update; SAC: G updates): the matmul FLOPs (torch.utils."
+          "flop_counter over the ensemble's steps), a bare bmm on [N, 256, 256] x [N, 256, 256] timed in the same "
+          "rounds (median), and the limit: the steps/s of nothing but those FLOPs at that rate.\n")
+    print("| configuration | matmul GFLOP/step | bmm GFLOP/s | limit steps/s | ensemble: % of limit | "
+          "ensemble: ms/step outside matmuls | loop: % of limit | loop: ms/step outside matmuls |")
     print("|---|---|---|---|---|---|---|---|")
     for name, row in rows:
         e, lp = row["ensemble_roofline"], row["loop_roofline"]
-        print(f"| {name} | {row['matmul_gflop_per_step']:.3f} | {row['bmm_peak_gflops']:.0f} | {row['limit_sps']:.1f} | "
-              f"{100 * e['fraction_of_limit']:.0f}% | {e['ms_outside_matmuls']:.2f} | "
-              f"{100 * lp['fraction_of_limit']:.0f}% | {lp['ms_outside_matmuls']:.2f} |")
+        print(f"| {name} | {row['matmul_gflop_per_step']:.3f} | {row['bmm_peak_gflops']:.0f} | {row['limit_sps']:.2f} | "
+              f"{100 * e['fraction_of_limit']:.0f}% | {e['ms_outside_matmuls']:.1f} | "
+              f"{100 * lp['fraction_of_limit']:.0f}% | {lp['ms_outside_matmuls']:.1f} |")
 
 
 def td3_target(num_q):
@@ -337,6 +498,10 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=5, help="timed rounds (after one warm-up round)")
     p.add_argument("--num-q", type=int, nargs="+", default=[2, 10], help="ensemble sizes N")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--sac-num-q", type=int, nargs="*", default=[10],
+                   help="AEQ-SAC ensemble sizes N (none: skip AEQ-SAC)")
+    p.add_argument("--sac-utd", type=int, default=20, help="AEQ-SAC's G, critic updates per environment step")
+    p.add_argument("--sac-steps", type=int, default=5, help="AEQ-SAC environment steps per variant per round")
     p.add_argument("--prefill", type=int, default=5000, help="random transitions stored before timing")
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     p.add_argument("--sample-calls", type=int, default=500, help="rb.sample(256) calls per round")
@@ -361,8 +526,13 @@ def main(argv=None):
         compare_updates(num_q=n, q_target=td3_target(n), device=device)
     print(f"check: LoopAEQTD3 and AEQTD3 agree (targets, losses, weights after one update) for N in {args.num_q}")
 
+    for n in args.sac_num_q:
+        compare_sac_updates(num_q=n, q_target="aeq" if n > 1 else "mean", device=device)
+    if args.sac_num_q:
+        print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
+
     impls = ["ensemble", "loop"] + (["compile"] if args.compile else [])
-    runners, peaks, flops = [], [], []
+    runners, flops, peak_n = [], [], []
     for n in args.num_q:
         for impl in impls:
             compile_mode = args.compile if impl == "compile" else None
@@ -370,39 +540,65 @@ def main(argv=None):
                                   args.prefill, args.buffer_size, compile_mode))
         # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
         flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
-        peaks.append(BmmPeak(n, device))
-    funcs = [lambda r=r: r.run(args.steps) for r in runners] + peaks
-    names = [f"{r.name} N={r.num_q}" for r in runners] + [f"bmm GFLOP/s N={n}" for n in args.num_q]
+        peak_n.append(n)
+    sac_runners = []
+    for n in args.sac_num_q:
+        sac_runners += [SACRunner(impl, n, args.sac_utd, device, args.seed, args.prefill, args.buffer_size)
+                        for impl in ("ensemble", "loop")]
+        flops.append(matmul_flops(lambda r=sac_runners[-2]: r.run(1)))
+        peak_n.append(n)
+    peaks = {n: BmmPeak(n, device) for n in peak_n}
+    funcs = ([lambda r=r: r.run(args.steps) for r in runners] + [lambda r=r: r.run(args.sac_steps) for r in sac_runners]
+             + list(peaks.values()))
+    names = ([f"{r.name} N={r.num_q}" for r in runners + sac_runners] + [f"bmm GFLOP/s N={n}" for n in peaks])
     t0 = time.perf_counter()
     print("steps/s per round, in the order " + ", ".join(names), file=sys.stderr)
     measured = interleaved(funcs, args.rounds, warmup=1, progress=True)
-    sps, peak_all = measured[:len(runners)], measured[len(runners):]
+    sps, sac_sps = measured[:len(runners)], measured[len(runners):len(runners) + len(sac_runners)]
+    peak_all = dict(zip(peaks, measured[len(runners) + len(sac_runners):]))
     elapsed = time.perf_counter() - t0
 
-    print(f"\nLearning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
-          f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
-          f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps ({elapsed:.0f} s):\n")
-    head = "| N | ensemble SPS | loop SPS | ensemble / loop |" + (" compiled SPS | compiled / ensemble |" if args.compile else "")
-    print(head)
-    print("|" + "---|" * (head.count("|") - 1))
+    def config_row(j, n, block):
+        med = [statistics.median(b) for b in block]
+        peak = statistics.median(peak_all[n])
+        return {"num_q": n, "ensemble_sps": med[0], "loop_sps": med[1], "ratio": med[0] / med[1],
+                "ensemble_all": block[0], "loop_all": block[1],
+                "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[n],
+                "limit_sps": peak * 1e9 / flops[j],
+                "ensemble_roofline": roofline(med[0], flops[j], peak), "loop_roofline": roofline(med[1], flops[j], peak)}
+
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
-               "sps": [], "sample": []}
+               "sps": [], "sac": [], "sample": []}
+    print(f"\nmachine: {machine()}, {elapsed:.0f} s of interleaved rounds")
+    if runners:
+        print(f"\nAEQ-TD3: learning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
+              f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
+              f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps:\n")
+        head = "| N | ensemble SPS | loop SPS | ensemble / loop |" + (" compiled SPS | compiled / ensemble |" if args.compile else "")
+        print(head)
+        print("|" + "---|" * (head.count("|") - 1))
     for j, n in enumerate(args.num_q):
         block = sps[j * len(impls):(j + 1) * len(impls)]
-        med = [statistics.median(b) for b in block]
-        peak = statistics.median(peak_all[j])
-        row = {"num_q": n, "q_target": td3_target(n), "ensemble_sps": med[0], "loop_sps": med[1],
-               "ratio": med[0] / med[1], "ensemble_all": block[0], "loop_all": block[1],
-               "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[j],
-               "limit_sps": peak * 1e9 / flops[j],
-               "ensemble_roofline": roofline(med[0], flops[j], peak), "loop_roofline": roofline(med[1], flops[j], peak)}
-        line = f"| {n} | {med[0]:.0f} | {med[1]:.0f} | {med[0] / med[1]:.2f}x |"
+        row = {**config_row(j, n, block), "q_target": td3_target(n)}
+        line = f"| {n} | {row['ensemble_sps']:.0f} | {row['loop_sps']:.0f} | {row['ratio']:.2f}x |"
         if args.compile:
-            row.update(compiled_sps=med[2], compiled_ratio=med[2] / med[0], compiled_all=block[2])
-            line += f" {med[2]:.0f} | {med[2] / med[0]:.2f}x |"
+            compiled = statistics.median(block[2])
+            row.update(compiled_sps=compiled, compiled_ratio=compiled / row["ensemble_sps"], compiled_all=block[2])
+            line += f" {compiled:.0f} | {row['compiled_ratio']:.2f}x |"
         print(line)
         results["sps"].append(row)
-    print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]], "step")
+    if sac_runners:
+        print(f"\nAEQ-SAC: learning-phase environment steps/s on {ENV_ID} (act + env step + G = {args.sac_utd} x "
+              f"(sample(256) + critic update + target update), policy and alpha at the last), median of {args.rounds} "
+              f"interleaved rounds of {args.sac_steps} environment steps:\n")
+        print("| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |")
+        print("|---|---|---|---|---|")
+    for k, n in enumerate(args.sac_num_q):
+        row = {**config_row(len(args.num_q) + k, n, sac_sps[2 * k:2 * k + 2]), "utd_ratio": args.sac_utd}
+        print(f"| {n} | {args.sac_utd} | {row['ensemble_sps']:.2f} | {row['loop_sps']:.2f} | {row['ratio']:.2f}x |")
+        results["sac"].append(row)
+    print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]]
+                   + [(f"SAC N={row['num_q']} G={row['utd_ratio']}", row) for row in results["sac"]])
 
     if args.sample_rounds > 0:
         rows = bench_sample(args, device)

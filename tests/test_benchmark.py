@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import aeq_td3
-from benchmarks.speed import LoopAEQTD3, compare_updates, copy_loop_to_ensemble
+import aeq_sac
+from benchmarks.speed import LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -27,7 +28,28 @@ def test_loop_matches_ensemble(num_q, q_target):
     # targets, losses, and every parameter after one update_critics / update_actor / update_targets
     diffs = compare_updates(num_q=num_q, q_target=q_target, batch_size=64)
     assert max(diffs.values()) < 1e-5
-    assert {"losses/qf_loss", "actor_loss", "critics", "critic_targets", "actor", "actor_target"} <= diffs.keys()
+    assert {"losses/qf_loss", "actor_loss", "qf", "qf_target", "actor", "actor_target"} <= diffs.keys()
+
+
+@pytest.mark.parametrize("num_q,q_target", [(10, "aeq"), (3, "redq")])
+def test_sac_loop_matches_ensemble(num_q, q_target):
+    # 3 G-updates then one more of each: statistics, log alpha, and every parameter of both agents
+    diffs = compare_sac_updates(num_q=num_q, q_target=q_target, batch_size=64)
+    assert max(diffs.values()) < 2e-5
+    assert {"losses/qf_loss", "losses/actor_loss", "losses/alpha_loss", "log_alpha", "qf", "qf_target",
+            "actor"} <= diffs.keys()
+
+
+def test_sac_check_detects_a_difference():
+    args = aeq_sac.Args(num_q=2)
+    low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
+    loop = LoopAEQSAC(args, 4, 2, low, high, "cpu")
+    ens = aeq_sac.AEQSAC(args, 4, 2, low, high, "cpu")
+    obs, act = torch.randn(8, 4), torch.rand(8, 2) * 2 - 1
+    assert not torch.allclose(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
+    copy_loop_to_ensemble(loop, ens)
+    torch.testing.assert_close(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
+    torch.testing.assert_close(ens.actor.get_action(obs)[2], loop.actor.get_action(obs)[2])
 
 
 def test_same_interface():
@@ -59,12 +81,19 @@ def test_speed_smoke(tmp_path):
     out = tmp_path / "speed.json"
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
            "--prefill", "300", "--buffer-size", "1000", "--sample-calls", "5", "--sample-rounds", "1",
-           "--threads", "1", "--device", "cpu", "--json", str(out)]
+           "--threads", "1", "--device", "cpu", "--sac-utd", "2", "--sac-steps", "1", "--json", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "| N | ensemble SPS | loop SPS | ensemble / loop |" in res.stdout
     assert "| 2 |" in res.stdout and "| 10 |" in res.stdout
+    assert "| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |" in res.stdout
+    for name in ("TD3 N=2", "TD3 N=10", "SAC N=10 G=2"):  # a roofline row per configuration
+        assert f"| {name} |" in res.stdout
     assert "ReplayBuffer.sample(256)" in res.stdout
     data = json.loads(out.read_text())
     assert [row["num_q"] for row in data["sps"]] == [2, 10]
-    assert all(row["ensemble_sps"] > 0 and row["loop_sps"] > 0 for row in data["sps"])
+    assert [row["num_q"] for row in data["sac"]] == [10]
+    for row in data["sps"] + data["sac"]:
+        assert row["ensemble_sps"] > 0 and row["loop_sps"] > 0
+        assert row["matmul_gflop_per_step"] > 0 and row["bmm_peak_gflops"] > 0
+        assert 0 < row["ensemble_roofline"]["fraction_of_limit"] < 2  # about 1 at most: a step does more than its matmuls
