@@ -207,7 +207,7 @@ def default_target_entropy(env_id, act_dim):
 
 
 def relu_backward_(grad, out):
-    """ReLU's backward in place: zero `grad` where the ReLU output `out` is 0 (autograd's rule, without a new tensor)."""
+    """ReLU's backward in place: zero `grad` where the ReLU's output `out` is 0 (autograd's rule, no new tensor)."""
     return torch.ops.aten.threshold_backward(grad, out, 0, grad_input=grad)
 
 
@@ -380,7 +380,9 @@ class AEQSAC:
         # alpha lives on the device, so no update needs a host sync; log alpha starts at 0 (alpha 1) as in REDQ
         self.log_alpha = torch.tensor(0.0 if args.autotune else math.log(args.alpha) if args.alpha > 0 else -math.inf,
                                       device=device, requires_grad=args.autotune)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.learning_rate) if args.autotune else None
+        # fused like the others: the unfused Adam reads its step count back with .item() at every step
+        self.alpha_optimizer = (torch.optim.Adam([self.log_alpha], lr=args.learning_rate, fused=True)
+                                if args.autotune else None)
         self.target_entropy = (args.target_entropy if args.target_entropy is not None
                                else default_target_entropy(args.env_id, act_dim))
 

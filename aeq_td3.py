@@ -162,7 +162,7 @@ class Actor(nn.Module):
 
 
 def relu_backward_(grad, out):
-    """ReLU's backward in place: zero `grad` where the ReLU output `out` is 0 (autograd's rule, without a new tensor)."""
+    """ReLU's backward in place: zero `grad` where the ReLU's output `out` is 0 (autograd's rule, no new tensor)."""
     return torch.ops.aten.threshold_backward(grad, out, 0, grad_input=grad)
 
 

@@ -369,8 +369,9 @@ class SACRunner:
         start = time.perf_counter()
         for _ in range(steps):
             with torch.no_grad():
-                action, _, _ = agent.actor.get_action(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])
-            self.obs, _ = step_env(self.env, self.obs, action[0].cpu().numpy(), self.rb)
+                obs = torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None]
+                action = agent.actor.get_action(obs)[0][0].cpu().numpy()
+            self.obs, _ = step_env(self.env, self.obs, action, self.rb)
             sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
         if device.type == "cuda":
             torch.cuda.synchronize()
@@ -420,7 +421,8 @@ def print_roofline(rows):
     print("|---|---|---|---|---|---|---|---|")
     for name, row in rows:
         e, lp = row["ensemble_roofline"], row["loop_roofline"]
-        print(f"| {name} | {row['matmul_gflop_per_step']:.3f} | {row['bmm_peak_gflops']:.0f} | {row['limit_sps']:.2f} | "
+        print(f"| {name} | {row['matmul_gflop_per_step']:.3f} | {row['bmm_peak_gflops']:.0f} | "
+              f"{row['limit_sps']:.2f} | "
               f"{100 * e['fraction_of_limit']:.0f}% | {e['ms_outside_matmuls']:.1f} | "
               f"{100 * lp['fraction_of_limit']:.0f}% | {lp['ms_outside_matmuls']:.1f} |")
 
@@ -565,7 +567,8 @@ def main(argv=None):
                 "ensemble_all": block[0], "loop_all": block[1],
                 "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[n],
                 "limit_sps": peak * 1e9 / flops[j],
-                "ensemble_roofline": roofline(med[0], flops[j], peak), "loop_roofline": roofline(med[1], flops[j], peak)}
+                "ensemble_roofline": roofline(med[0], flops[j], peak),
+                "loop_roofline": roofline(med[1], flops[j], peak)}
 
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
                "sps": [], "sac": [], "sample": []}
@@ -574,7 +577,8 @@ def main(argv=None):
         print(f"\nAEQ-TD3: learning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
               f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
               f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps:\n")
-        head = "| N | ensemble SPS | loop SPS | ensemble / loop |" + (" compiled SPS | compiled / ensemble |" if args.compile else "")
+        head = ("| N | ensemble SPS | loop SPS | ensemble / loop |"
+                + (" compiled SPS | compiled / ensemble |" if args.compile else ""))
         print(head)
         print("|" + "---|" * (head.count("|") - 1))
     for j, n in enumerate(args.num_q):

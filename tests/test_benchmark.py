@@ -9,7 +9,8 @@ import torch
 
 import aeq_td3
 import aeq_sac
-from benchmarks.speed import LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble
+from benchmarks.speed import (LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble,
+                              sac_learning_step)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -50,6 +51,25 @@ def test_sac_check_detects_a_difference():
     copy_loop_to_ensemble(loop, ens)
     torch.testing.assert_close(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
     torch.testing.assert_close(ens.actor.get_action(obs)[2], loop.actor.get_action(obs)[2])
+
+
+def test_sac_g_loop_never_reads_a_tensor_back_to_the_host(monkeypatch):
+    # issue 9: on a GPU any read-back inside the G updates would stall each of them; alpha stays a device tensor
+    args = aeq_sac.Args(num_q=3, utd_ratio=2, policy_frequency=2)
+    low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
+    agent = aeq_sac.AEQSAC(args, 4, 2, low, high, "cpu")
+    rb = aeq_sac.ReplayBuffer(64, 4, 2)
+    for _ in range(64):
+        rb.add(np.random.randn(4), np.random.uniform(-1, 1, 2), 1.0, np.random.randn(4), False)
+
+    def read_back(self, *a, **k):
+        raise AssertionError("a tensor was read back to the host inside the G-loop")
+
+    for name in ("item", "tolist", "numpy", "__bool__", "__float__", "__int__"):
+        monkeypatch.setattr(torch.Tensor, name, read_back)
+    sac_learning_step(agent, rb, 16, args.utd_ratio, args.policy_frequency)
+    monkeypatch.undo()
+    assert agent.log_alpha.item() != 0.0  # alpha was updated
 
 
 def test_same_interface():
@@ -96,4 +116,4 @@ def test_speed_smoke(tmp_path):
     for row in data["sps"] + data["sac"]:
         assert row["ensemble_sps"] > 0 and row["loop_sps"] > 0
         assert row["matmul_gflop_per_step"] > 0 and row["bmm_peak_gflops"] > 0
-        assert 0 < row["ensemble_roofline"]["fraction_of_limit"] < 2  # about 1 at most: a step does more than its matmuls
+        assert 0 < row["ensemble_roofline"]["fraction_of_limit"] < 2  # below 1 but for noise: a step is more than matmuls
