@@ -406,16 +406,19 @@ class BmmPeak:
         return self.calls * self.flops / (time.perf_counter() - start) / 1e9
 
 
-def roofline(sps, flops_per_step, peak_gflops):
-    """Steps/s against the limit of doing nothing but the step's matmuls at the bmm peak."""
-    limit = peak_gflops * 1e9 / flops_per_step
-    return {"fraction_of_limit": sps / limit, "ms_outside_matmuls": 1e3 / sps - 1e3 / limit}
+def roofline(sps_rounds, flops_per_step, peak_rounds):
+    """Steps/s against the limit of doing nothing but the step's matmuls at the bmm peak, each round against the
+    peak of the same round (the load of a shared machine moves both), then the median over rounds."""
+    limits = [peak * 1e9 / flops_per_step for peak in peak_rounds]
+    return {"fraction_of_limit": statistics.median(s / lim for s, lim in zip(sps_rounds, limits)),
+            "ms_outside_matmuls": statistics.median(1e3 / s - 1e3 / lim for s, lim in zip(sps_rounds, limits))}
 
 
 def print_roofline(rows):
     print("\nRoofline per environment step (TD3: one update; SAC: G updates): the matmul FLOPs (torch.utils."
           "flop_counter over the ensemble's steps), a bare bmm on [N, 256, 256] x [N, 256, 256] timed in the same "
-          "rounds (median), and the limit: the steps/s of nothing but those FLOPs at that rate.\n")
+          "rounds, and the limit: the steps/s of nothing but those FLOPs at that rate (fractions and times: each "
+          "round against its own bmm rate, median over rounds; bmm GFLOP/s and limit: medians).\n")
     print("| configuration | matmul GFLOP/step | bmm GFLOP/s | limit steps/s | ensemble: % of limit | "
           "ensemble: ms/step outside matmuls | loop: % of limit | loop: ms/step outside matmuls |")
     print("|---|---|---|---|---|---|---|---|")
@@ -567,8 +570,8 @@ def main(argv=None):
                 "ensemble_all": block[0], "loop_all": block[1],
                 "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[n],
                 "limit_sps": peak * 1e9 / flops[j],
-                "ensemble_roofline": roofline(med[0], flops[j], peak),
-                "loop_roofline": roofline(med[1], flops[j], peak)}
+                "ensemble_roofline": roofline(block[0], flops[j], peak_all[n]),
+                "loop_roofline": roofline(block[1], flops[j], peak_all[n])}
 
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
                "sps": [], "sac": [], "sample": []}
