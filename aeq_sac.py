@@ -211,6 +211,13 @@ def relu_backward_(grad, out):
     return torch.ops.aten.threshold_backward(grad, out, 0, grad_input=grad)
 
 
+def add_relu_(z, bias):
+    """relu(z + bias), in place in z: one pass on a CPU (aten's fused _add_relu_ has only a CPU kernel)."""
+    if z.device.type == "cpu":
+        return torch.ops.aten._add_relu_(z, bias)
+    return z.add_(bias).relu_()
+
+
 class EnsembleMLP(torch.autograd.Function):
     """relu(x W1 + b1) -> relu(. W2 + b2) -> . W3 + b3 for N critics at once, x = [obs, actions]: [B, in] -> [N, B, 1].
 
@@ -223,9 +230,8 @@ class EnsembleMLP(torch.autograd.Function):
     @staticmethod
     def forward(ctx, obs, actions, w1, b1, w2, b2, w3, b3):
         x = torch.cat([obs, actions], dim=-1).expand(w1.shape[0], -1, -1)  # [N, B, in], a view: no copy per critic
-        # _add_relu_: bias add and ReLU in one pass over the matmul's output (the same values as relu(x W + b))
-        h1 = torch.ops.aten._add_relu_(torch.bmm(x, w1), b1)
-        h2 = torch.ops.aten._add_relu_(torch.bmm(h1, w2), b2)
+        h1 = add_relu_(torch.bmm(x, w1), b1)  # the same values as relu(x W1 + b1)
+        h2 = add_relu_(torch.bmm(h1, w2), b2)
         ctx.save_for_backward(x, w1, h1, w2, h2, w3)
         ctx.obs_dim = obs.shape[-1]
         return torch.baddbmm(b3, h2, w3)
