@@ -1,7 +1,8 @@
-"""Learning-phase speed of aeq_td3.AEQTD3 (stacked critic ensemble) against a per-critic loop baseline.
+"""Learning-phase speed of aeq_td3.AEQTD3 and aeq_sac.AEQSAC (stacked critic ensembles) against per-critic loop
+baselines with the authors' structure, and each step against its fp32 matmul roofline.
 
-    python benchmarks/speed.py                      # defaults: a few minutes on 2 CPU cores
-    python benchmarks/speed.py --steps 5 --rounds 1 # smoke run
+    python benchmarks/speed.py --threads 1          # a few minutes on 2 CPU cores
+    python benchmarks/speed.py --steps 5 --rounds 1 --sac-steps 1 --sac-utd 2  # smoke run
 
 Timings on a shared machine are noisy, so the variants run in interleaved rounds (A B C D, D C B A, ...)
 and the table reports each variant's median and the ratio of medians, which is what should be compared.
