@@ -52,7 +52,7 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
-    runner = Runner("ensemble", args.num_q, device, args.seed, prefill=args.prefill, buffer_size=100_000)
+    runner = Runner("ensemble", args.num_q, "aeq", device, args.seed, prefill=args.prefill, buffer_size=100_000)
     rb = measured_buffer(args.prefill, args.seed)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
