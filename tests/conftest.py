@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ["aeq_td3", "aeq_sac"]
@@ -62,6 +63,39 @@ def _find_run_dir(cwd):
     dirs = [d for d in runs.iterdir() if d.is_dir()]
     assert len(dirs) == 1, f"expected one run directory under {runs}, found {dirs}"
     return dirs[0]
+
+
+def random_batch(algo, obs_dim, act_dim, low, high, batch=32, seed=0, dones=None):
+    """A Batch of the script's type with random fields (a third of the rows terminal, unless `dones` is given)."""
+    g = torch.Generator().manual_seed(seed)
+    obs, next_obs = torch.randn(batch, obs_dim, generator=g), torch.randn(batch, obs_dim, generator=g)
+    low, high = torch.as_tensor(low), torch.as_tensor(high)
+    actions = low + (high - low) * torch.rand(batch, act_dim, generator=g)
+    rewards = torch.randn(batch, generator=g)
+    if dones is None:
+        dones = (torch.rand(batch, generator=g) < 0.3).float()
+    familiarity = torch.rand(batch, generator=g)
+    return algo.Batch(obs, actions, rewards, next_obs, dones, familiarity, torch.arange(batch))
+
+
+def perturb(module, seed=1, scale=0.1):
+    """Adds seeded Gaussian noise to every parameter (so that online and target nets differ)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+
+
+def capture_step_grads(optimizer, params):
+    """Wraps optimizer.step to record the gradients it is about to apply."""
+    grads, step = [], optimizer.step
+
+    def wrapped(*a, **k):
+        grads.append([None if p.grad is None else p.grad.detach().clone() for p in params])
+        return step(*a, **k)
+
+    optimizer.step = wrapped
+    return grads
 
 
 @pytest.fixture(scope="session", params=SCRIPTS)

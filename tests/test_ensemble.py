@@ -7,6 +7,8 @@ import pytest
 import torch
 import torch.nn as nn
 
+from conftest import capture_step_grads, perturb, random_batch
+
 OBS_DIM, ACT_DIM, N = 5, 2, 4
 
 
@@ -142,34 +144,7 @@ def make_agent(td3, **overrides):
 
 
 def make_batch(td3, batch=32, seed=0, dones=None):
-    g = torch.Generator().manual_seed(seed)
-    obs, next_obs = torch.randn(batch, OBS_DIM, generator=g), torch.randn(batch, OBS_DIM, generator=g)
-    low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
-    actions = low + (high - low) * torch.rand(batch, ACT_DIM, generator=g)
-    rewards = torch.randn(batch, generator=g)
-    if dones is None:
-        dones = (torch.rand(batch, generator=g) < 0.3).float()
-    familiarity = torch.rand(batch, generator=g)
-    return td3.Batch(obs, actions, rewards, next_obs, dones, familiarity, torch.arange(batch))
-
-
-def perturb(module, seed=1, scale=0.1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(torch.randn(p.shape, generator=g) * scale)
-
-
-def capture_step_grads(optimizer, params):
-    """Wraps optimizer.step to record the gradients it is about to apply."""
-    grads, step = [], optimizer.step
-
-    def wrapped(*a, **k):
-        grads.append([None if p.grad is None else p.grad.detach().clone() for p in params])
-        return step(*a, **k)
-
-    optimizer.step = wrapped
-    return grads
+    return random_batch(td3, OBS_DIM, ACT_DIM, LOW, HIGH, batch, seed, dones)
 
 
 def hand_y(agent, data, mode):

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import aeq_sac
+from conftest import capture_step_grads, perturb, random_batch
 
 OBS_DIM, ACT_DIM, N = 5, 2, 4
 LOW, HIGH = np.array([-2.0, 0.0], dtype=np.float32), np.array([2.0, 1.0], dtype=np.float32)
@@ -27,33 +28,7 @@ def make_agent(**overrides):
 
 
 def make_batch(batch=32, seed=0, dones=None):
-    g = torch.Generator().manual_seed(seed)
-    obs, next_obs = torch.randn(batch, OBS_DIM, generator=g), torch.randn(batch, OBS_DIM, generator=g)
-    low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
-    actions = low + (high - low) * torch.rand(batch, ACT_DIM, generator=g)
-    rewards = torch.randn(batch, generator=g)
-    if dones is None:
-        dones = (torch.rand(batch, generator=g) < 0.3).float()
-    familiarity = torch.rand(batch, generator=g)
-    return aeq_sac.Batch(obs, actions, rewards, next_obs, dones, familiarity, torch.arange(batch))
-
-
-def perturb(module, seed=1, scale=0.1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(torch.randn(p.shape, generator=g) * scale)
-
-
-def capture_step_grads(optimizer, params):
-    grads, step = [], optimizer.step
-
-    def wrapped(*a, **k):
-        grads.append([None if p.grad is None else p.grad.detach().clone() for p in params])
-        return step(*a, **k)
-
-    optimizer.step = wrapped
-    return grads
+    return random_batch(aeq_sac, OBS_DIM, ACT_DIM, LOW, HIGH, batch, seed, dones)
 
 
 def reference_log_prob(u, mean, log_std, scale):
