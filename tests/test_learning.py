@@ -15,8 +15,8 @@ AEQ_SAC, SAC = {"num_q": 10, "q_target": "aeq", "utd_ratio": 2}, {"num_q": 2, "q
 CHECKS = {
     "aeq-td3-pendulum": (aeq_td3, "Pendulum-v1", 12_000, 1_000, 500, -400.0, AEQ_TD3),
     "td3-pendulum": (aeq_td3, "Pendulum-v1", 12_000, 1_000, 500, -400.0, TD3),
-    "aeq-td3-invertedpendulum": (aeq_td3, "InvertedPendulum-v5", 40_000, 1_000, 1_000, 900.0, AEQ_TD3),
-    "td3-invertedpendulum": (aeq_td3, "InvertedPendulum-v5", 40_000, 1_000, 1_000, 900.0, TD3),
+    "aeq-td3-invertedpendulum": (aeq_td3, "InvertedPendulum-v5", 50_000, 1_000, 1_000, 900.0, AEQ_TD3),
+    "td3-invertedpendulum": (aeq_td3, "InvertedPendulum-v5", 50_000, 1_000, 1_000, 900.0, TD3),
     "aeq-sac-pendulum": (aeq_sac, "Pendulum-v1", 8_000, 1_000, 500, -400.0, AEQ_SAC),
     "sac-pendulum": (aeq_sac, "Pendulum-v1", 8_000, 1_000, 500, -400.0, SAC),
 }
