@@ -47,6 +47,27 @@ class LoopCritic(nn.Module):
         return self.l3(F.relu(self.l2(x))).squeeze(-1)
 
 
+def loop_critic_step(critics, optimizers, data, next_q, target_value, next_q_value):
+    """The authors' critic regression: each of the N modules' own MSE to the same y, summed, N optimizer steps;
+    returns the same statistics as the scripts' update_critics."""
+    q_list = [c(data.obs, data.actions) for c in critics]
+    qf_loss = sum(F.mse_loss(q, next_q_value) for q in q_list)
+    for opt in optimizers:
+        opt.zero_grad(set_to_none=True)
+    qf_loss.backward()
+    for opt in optimizers:
+        opt.step()
+    ensemble_mean = next_q.mean(dim=1)
+    return {
+        "losses/qf_loss": qf_loss.detach(),
+        "losses/qf_values": torch.stack(q_list, dim=1).detach().mean(),
+        "aeq/ensemble_mean_q": ensemble_mean.mean(),
+        "aeq/uncertainty": next_q.std(dim=1).mean() if next_q.shape[1] > 1 else next_q.new_zeros(()),
+        "aeq/familiarity": data.familiarity.mean(),
+        "aeq/penalty": (ensemble_mean - target_value).mean(),
+    }
+
+
 class LoopAEQTD3:
     """The baseline: AEQTD3's update with the structure of the authors' code (gxywy/AEQ, AEQ-TD3/TD3.py).
 
@@ -77,23 +98,7 @@ class LoopAEQTD3:
             target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
                                            args.num_min)
             next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * target_value
-        q_list = [c(data.obs, data.actions) for c in self.critics]
-        qf_loss = sum(F.mse_loss(q, next_q_value) for q in q_list)  # each critic's own MSE, summed
-        for opt in self.critic_optimizers:
-            opt.zero_grad(set_to_none=True)
-        qf_loss.backward()
-        for opt in self.critic_optimizers:
-            opt.step()
-        q_values = torch.stack(q_list, dim=1).detach()
-        ensemble_mean = next_q.mean(dim=1)
-        return {
-            "losses/qf_loss": qf_loss.detach(),
-            "losses/qf_values": q_values.mean(),
-            "aeq/ensemble_mean_q": ensemble_mean.mean(),
-            "aeq/uncertainty": next_q.std(dim=1).mean() if args.num_q > 1 else next_q.new_zeros(()),
-            "aeq/familiarity": data.familiarity.mean(),
-            "aeq/penalty": (ensemble_mean - target_value).mean(),
-        }
+        return loop_critic_step(self.critics, self.critic_optimizers, data, next_q, target_value, next_q_value)
 
     def update_actor(self, data: Batch):
         # frozen like AEQTD3's critics, so both skip the critic weight gradients and do equal work
@@ -143,23 +148,7 @@ class LoopAEQSAC:
             target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
                                            args.num_min)
             next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * (target_value - alpha * next_log_prob)
-        q_list = [c(data.obs, data.actions) for c in self.critics]
-        qf_loss = sum(F.mse_loss(q, next_q_value) for q in q_list)
-        for opt in self.critic_optimizers:
-            opt.zero_grad(set_to_none=True)
-        qf_loss.backward()
-        for opt in self.critic_optimizers:
-            opt.step()
-        q_values = torch.stack(q_list, dim=1).detach()
-        ensemble_mean = next_q.mean(dim=1)
-        return {
-            "losses/qf_loss": qf_loss.detach(),
-            "losses/qf_values": q_values.mean(),
-            "aeq/ensemble_mean_q": ensemble_mean.mean(),
-            "aeq/uncertainty": next_q.std(dim=1).mean() if args.num_q > 1 else next_q.new_zeros(()),
-            "aeq/familiarity": data.familiarity.mean(),
-            "aeq/penalty": (ensemble_mean - target_value).mean(),
-        }
+        return loop_critic_step(self.critics, self.critic_optimizers, data, next_q, target_value, next_q_value)
 
     def update_actor_and_alpha(self, data: Batch):
         actions, log_prob, _ = self.actor.get_action(data.obs)
