@@ -1,17 +1,14 @@
 # AEQ-SAC: REDQ's SAC with N critics and G critic updates per environment step, whose critic target is the
 # ensemble mean penalised by the critics' standard deviation, scaled by how familiar the replayed transition is
 # (Gong et al., IJCAI-23, Eq. 11 with SAC's entropy term). REDQ, SAC and SAC20 run from this file too.
-import csv
-import io
-import json
+# Read top to bottom: Args, make_env, the policy, the critic ensemble, the replay buffer with its counts (Eq. 10),
+# the target (Eq. 6-8, 11), the updates (Eq. 14), the training loop. The machinery no equation touches
+# (checkpoints, logs, the bias meter, the familiarity tracker) is imported from aeq_utils/.
 import math
 import os
-import pickle
 import random
-import signal
 import sys
-import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import gymnasium as gym
@@ -20,9 +17,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
+from aeq_utils.bias import FreshEpisodeBiasMeter
+from aeq_utils.checkpoint import EpisodeRecorder, resume_args
+from aeq_utils.errors import UsageError
+from aeq_utils.instruments import Instruments
+from aeq_utils.kernels import ensemble_mlp
+from aeq_utils.runs import Run, check_env, check_run_args, exit_codes
 
 @dataclass
 class Args:
@@ -109,59 +110,16 @@ class Args:
 
 SCRIPT = "aeq_sac"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
-LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
-MAX_SEED = 2**32 - 1 - 100
-CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.json marks a finished run
-EXIT_REQUEUE = 75  # EX_TEMPFAIL: stopped by SIGTERM after writing a checkpoint; --resume continues the run
-EXIT_SIGTERM = 143  # 128 + SIGTERM: stopped by SIGTERM without a checkpoint (--checkpoint-frequency 0)
 # REDQ's (from MBPO) target entropies; any other task gets -dim(A)
 TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # REDQ's clamp of the policy's log standard deviation
-BIAS_STATES_PER_EPISODE = 350  # REDQ's bias setting (n_mc_cutoff): the first 350 states of each episode
-BIAS_MAX_EPISODE_STEPS = 1000  # REDQ's max_ep_len: the episodes run on until termination or this many steps
-BIAS_SEED_OFFSET = 200  # the measurement's episodes and noise come from a generator seeded with seed + this
-
-
-class UsageError(Exception):
-    """Bad input, reported as one line before training starts."""
 
 
 def check_args(args: Args) -> None:
-    for f in fields(args):
-        value = getattr(args, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise UsageError(f"--{f.name.replace('_', '-')} must be finite, got {value}")
-    positive = ("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio", "policy_frequency",
-                "eval_frequency", "eval_episodes", "learning_rate", "tau", "bias_eval_states", "track_frequency")
-    for name in positive:
-        if getattr(args, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("alpha", "learning_starts", "bias_eval_frequency", "checkpoint_frequency"):
-        if getattr(args, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
-    if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
-        raise UsageError(f"--seed must lie in [0, {MAX_SEED}], got {args.seed}")
-    if args.run_name is not None and (not args.run_name or os.sep in args.run_name or args.run_name in (".", "..")):
-        raise UsageError(f"--run-name {args.run_name!r} must be a plain folder name (no {os.sep!r})")
-    if not 0 < args.gamma <= 1:
-        raise UsageError(f"--gamma must lie in (0, 1], got {args.gamma}")
-    if args.tau > 1:
-        raise UsageError(f"--tau must lie in (0, 1], got {args.tau}")
-    if args.batch_size > args.buffer_size:
-        raise UsageError(f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}")
-    if args.learning_starts >= args.total_timesteps:
-        raise UsageError(f"--learning-starts {args.learning_starts} is not before the last step "
-                         f"(--total-timesteps {args.total_timesteps}): nothing would be learned")
-    if args.eval_frequency > args.total_timesteps:
-        raise UsageError(f"--eval-frequency {args.eval_frequency} exceeds --total-timesteps "
-                         f"{args.total_timesteps}: the run would never be evaluated")
-    if args.bias_eval_frequency > args.total_timesteps:
-        raise UsageError(f"--bias-eval-frequency {args.bias_eval_frequency} exceeds --total-timesteps "
-                         f"{args.total_timesteps}: the bias would never be measured")
-    for index in args.track_indices:
-        if not 0 <= index < args.buffer_size:
-            raise UsageError(f"--track-indices {index} is not a slot of the buffer (0 .. --buffer-size - 1 = "
-                             f"{args.buffer_size - 1})")
+    check_run_args(args, positive=("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio",
+                                   "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau",
+                                   "bias_eval_states", "track_frequency"),
+                   non_negative=("alpha", "learning_starts", "bias_eval_frequency", "checkpoint_frequency"))
     if args.q_target in STD_TARGETS and args.num_q < 2:
         raise UsageError(f"--q-target {args.q_target} needs the critics' standard deviation: --num-q must be >= 2")
     if args.q_target == "redq" and args.num_min > args.num_q:
@@ -170,8 +128,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--alpha {args.alpha} is tuned away by autotuning: add --no-autotune to fix alpha")
     if not args.autotune and args.target_entropy is not None:
         raise UsageError("--target-entropy only matters with autotuning: drop --no-autotune or --target-entropy")
-    if args.capture_video and args.checkpoint_frequency > 0:  # a resumed RecordVideo would restart its episode count
-        raise UsageError("--capture-video cannot be checkpointed: drop it or --checkpoint-frequency")
+    check_env(args, "AEQ-SAC")
 
 
 def make_env(env_id, seed, capture_video=False, run_name=None):
@@ -187,55 +144,6 @@ def make_env(env_id, seed, capture_video=False, run_name=None):
         return EpisodeRecorder(env)
 
     return thunk
-
-
-def rng_state(generator: np.random.Generator):
-    return generator.bit_generator.state  # a dict of str and int: loads with torch.load(weights_only=True)
-
-
-class EpisodeRecorder(gym.Wrapper):
-    """Records what rebuilds the env's state exactly: the RNG state its last reset drew from, and the actions since.
-
-    A MuJoCo env inside an episode holds more than qpos/qvel (time, the solver's warmstart, TimeLimit's and
-    RecordEpisodeStatistics' counters); replaying the episode from the same reset rebuilds all of it, for any
-    env whose reset depends only on its RNG and whose steps are deterministic (Gymnasium's MuJoCo tasks).
-    """
-
-    def reset(self, *, seed=None, options=None):  # the scripts pass no options, so none are recorded
-        self._reset_seed = seed
-        self._reset_rng = None if seed is not None else rng_state(self.unwrapped.np_random)
-        self._actions, self._done = [], False
-        self._obs, info = self.env.reset(seed=seed, options=options)
-        return self._obs, info
-
-    def step(self, action):
-        self._actions.append(np.array(action, copy=True))
-        self._obs, reward, terminated, truncated, info = self.env.step(action)
-        self._done = terminated or truncated
-        return self._obs, reward, terminated, truncated, info
-
-    def state_dict(self):
-        if self._done:  # the next reset draws from the RNG as it is now: nothing to replay
-            replay = {"seed": None, "rng": rng_state(self.unwrapped.np_random), "actions": None, "obs": None}
-        else:
-            replay = {"seed": self._reset_seed, "rng": self._reset_rng,
-                      "actions": torch.as_tensor(np.array(self._actions)), "obs": torch.as_tensor(self._obs)}
-        return {**replay, "action_space_rng": rng_state(self.action_space.np_random)}
-
-    def load_state_dict(self, state):
-        if state["seed"] is None:
-            self.unwrapped.np_random.bit_generator.state = state["rng"]
-        if state["actions"] is None:
-            self._done = True
-        else:
-            self.reset(seed=state["seed"])
-            for action in state["actions"]:
-                self.step(action.numpy())
-            if not np.array_equal(self._obs, state["obs"].numpy()):
-                raise UsageError(f"{self.spec.id if self.spec else self.unwrapped} did not replay to its saved state: "
-                                 "resuming needs an env whose reset depends only on its RNG and whose steps are "
-                                 "deterministic")
-        self.action_space.np_random.bit_generator.state = state["action_space_rng"]
 
 
 class Actor(nn.Module):
@@ -291,80 +199,24 @@ def default_target_entropy(env_id, act_dim):
     return TARGET_ENTROPY.get(name, -float(act_dim))
 
 
-def relu_backward_(grad, out):
-    """ReLU's backward in place: zero `grad` where the ReLU's output `out` is 0 (autograd's rule, no new tensor)."""
-    return torch.ops.aten.threshold_backward(grad, out, 0, grad_input=grad)
 
-
-def add_relu_(z, bias):
-    """relu(z + bias), in place in z: one pass on a CPU (aten's fused _add_relu_ has only a CPU kernel)."""
-    if z.device.type == "cpu":
-        return torch.ops.aten._add_relu_(z, bias)
-    return z.add_(bias).relu_()
-
-
-class EnsembleMLP(torch.autograd.Function):
-    """relu(x W1 + b1) -> relu(. W2 + b2) -> . W3 + b3 for N critics at once, x = [obs, actions]: [B, in] -> [N, B, 1].
-
-    The backward is autograd's chain rule written out, with fewer passes over the [N, B, hidden] activations,
-    which take half the step's time on a CPU (benchmarks/speed.py): bias and ReLU in one in-place pass, ReLU's
-    backward overwriting its gradient, the last layer's input gradient a broadcast product instead of a K = 1
-    matmul, and no gradient for `obs` or the weights unless asked for.
-    """
-
-    @staticmethod
-    def forward(ctx, obs, actions, w1, b1, w2, b2, w3, b3):
-        x = torch.cat([obs, actions], dim=-1).expand(w1.shape[0], -1, -1)  # [N, B, in], a view: no copy per critic
-        h1 = add_relu_(torch.bmm(x, w1), b1)  # the same values as relu(x W1 + b1)
-        h2 = add_relu_(torch.bmm(h1, w2), b2)
-        ctx.save_for_backward(x, w1, h1, w2, h2, w3)
-        ctx.obs_dim = obs.shape[-1]
-        return torch.baddbmm(b3, h2, w3)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_q):
-        x, w1, h1, w2, h2, w3 = ctx.saved_tensors
-        need = ctx.needs_input_grad
-        grads = [None] * 8
-        if need[6]:
-            grads[6] = torch.bmm(h2.transpose(1, 2), grad_q)
-        if need[7]:
-            grads[7] = grad_q.sum(dim=1, keepdim=True)
-        if not any(need[:6]):
-            return tuple(grads)
-        grad_z2 = relu_backward_(grad_q * w3.transpose(1, 2), h2)  # dL/d(h1 W2 + b2), [N, B, hidden]
-        if need[4]:
-            grads[4] = torch.bmm(h1.transpose(1, 2), grad_z2)
-        if need[5]:
-            grads[5] = grad_z2.sum(dim=1, keepdim=True)
-        if not any(need[:4]):
-            return tuple(grads)
-        grad_z1 = relu_backward_(torch.bmm(grad_z2, w2.transpose(1, 2)), h1)  # dL/d(x W1 + b1)
-        if need[2]:
-            grads[2] = torch.bmm(x.transpose(1, 2), grad_z1)
-        if need[3]:
-            grads[3] = grad_z1.sum(dim=1, keepdim=True)
-        # the inputs are shared by all critics, so their gradient sums over N; only the parts asked for
-        # (the actor's update needs the actions' alone)
-        d = ctx.obs_dim
-        if need[0]:
-            grads[0] = torch.bmm(grad_z1, w1[:, :d].transpose(1, 2)).sum(dim=0)
-        if need[1]:
-            grads[1] = torch.bmm(grad_z1, w1[:, d:].transpose(1, 2)).sum(dim=0)
-        return tuple(grads)
+# The stock critics' forward and backward, written out by hand in aeq_utils/kernels.py with fewer passes over the
+# activations (1.2x the training step on a CPU, benchmarks/speed.py; equal to `CriticEnsemble.layers` below up to
+# float rounding, tests/test_kernels.py). It only knows the stock architecture: set this to False when you change
+# `layers` (a LayerNorm, another activation), and autograd does the rest. Width and depth may change freely.
+FUSED_CRITIC = True
 
 
 class CriticEnsemble(nn.Module):
-    """N independent 256-256 Q-networks with stacked parameters, evaluated with batched matmuls.
+    """N independent Q-networks with stacked parameters, evaluated with batched matmuls.
 
     forward(obs, actions) returns [B, N]: column i is critic i's Q(s, a). Layer k of critic i is
     `weights[k][i]` ([in, out]) and `biases[k][i]` ([1, out]).
     """
 
-    def __init__(self, num_q, obs_dim, act_dim, hidden=256):
+    def __init__(self, num_q, obs_dim, act_dim, hidden_sizes=(256, 256)):
         super().__init__()
-        sizes = [obs_dim + act_dim, hidden, hidden, 1]
+        sizes = [obs_dim + act_dim, *hidden_sizes, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
@@ -372,11 +224,21 @@ class CriticEnsemble(nn.Module):
             bound = 1.0 / math.sqrt(fan_in)
             self.weights.append(nn.Parameter(torch.empty(num_q, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_q, 1, fan_out).uniform_(-bound, bound)))
+        self.fused = FUSED_CRITIC and len(hidden_sizes) == 2
+
+    def layers(self, x):
+        """x = [obs, actions], [B, in] -> [N, B, 1]."""
+        h = x
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.matmul(h, w) + b  # [N, B, out]: critic i computes h_i W_i + b_i (the first layer broadcasts x)
+            if k < len(self.weights) - 1:
+                h = F.relu(h)
+        return h
 
     def forward(self, obs, actions):
-        (w1, w2, w3), (b1, b2, b3) = self.weights, self.biases
-        return EnsembleMLP.apply(obs, actions, w1, b1, w2, b2, w3, b3).squeeze(-1).T  # [N, B, 1] -> [B, N]
-
+        if self.fused:
+            return ensemble_mlp(obs, actions, self.weights, self.biases)
+        return self.layers(torch.cat([obs, actions], dim=-1)).squeeze(-1).T  # [N, B, 1] -> [B, N]
 
 class Batch(NamedTuple):
     obs: torch.Tensor
@@ -609,453 +471,28 @@ def evaluate(actor, env, episodes, device):
     return np.array(returns), np.array(lengths)
 
 
-def soft_returns_to_go(rewards, log_probs, alpha, gamma):
-    """REDQ's Monte-Carlo soft Q of each step of one episode,
-    G_t = r_t + gamma (G_{t+1} - alpha log pi(a_{t+1}|s_{t+1})), and G_T = r_T at its last step (no bootstrap, as
-    REDQ, also when the episode was cut at its step limit)."""
-    returns = np.empty(len(rewards))
-    following = 0.0
-    for t in range(len(rewards) - 1, -1, -1):
-        returns[t] = rewards[t] + gamma * following
-        following = returns[t] - alpha * log_probs[t]  # what step t contributes to step t - 1's return
-    return returns
-
-
-@torch.no_grad()
-def episode_rollouts(envs, policy, seeds, generators, keep, max_steps, device):
-    """One fresh episode in each of `envs`, all stepped in lockstep with one batched `policy` call per step,
-    each until it terminates, is truncated, or reaches `max_steps`.
-
-    policy(obs [n, obs_dim], noise [n, act_dim]) -> (actions, log_probs); episode i resets with seeds[i] and
-    takes its noise from generators[i] (so it does not depend on the other episodes). Returns, per episode,
-    the observations and actions of its first `keep` steps and the rewards and log-probabilities of all its steps.
-    """
-    act_dim = envs[0].action_space.shape[0]
-    obs = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)])
-    kept_obs, kept_actions = [[] for _ in envs], [[] for _ in envs]
-    rewards, log_probs = [[] for _ in envs], [[] for _ in envs]
-    active = np.arange(len(envs))
-    for t in range(max_steps):
-        noise = torch.stack([torch.randn(act_dim, generator=generators[i]) for i in active]).to(device)
-        actions, log_prob = policy(torch.as_tensor(obs, dtype=torch.float32, device=device), noise)
-        actions, log_prob = actions.cpu().numpy(), log_prob.double().cpu().numpy()
-        alive = []
-        for j, i in enumerate(active):
-            if t < keep:
-                kept_obs[i].append(obs[j].copy())  # obs[j] is overwritten below
-                kept_actions[i].append(actions[j])
-            next_obs, reward, terminated, truncated, _ = envs[i].step(actions[j])
-            rewards[i].append(float(reward))
-            log_probs[i].append(log_prob[j])
-            if not (terminated or truncated):
-                alive.append(j)
-                obs[j] = next_obs
-        if not alive:
-            break
-        active, obs = active[alive], obs[alive]
-    return kept_obs, kept_actions, rewards, log_probs
-
-
-def bias_statistics(q, returns):
-    """The bias.csv row (without the step) from each state's Q estimate and Monte-Carlo return."""
-    bias = q - returns
-    normalized = bias / np.maximum(np.abs(returns), 10.0)  # REDQ's normalisation, per state
-    # population standard deviations over the measured states, as REDQ's logger reports them
-    return {"q_mean": q.mean(), "mc_return_mean": returns.mean(), "bias_mean": bias.mean(), "bias_std": bias.std(),
-            "normalized_bias_mean": normalized.mean(), "normalized_bias_std": normalized.std()}
-
-
-class CsvLog:
-    """Rows appended to a CSV file, each flushed at once; the header is written when the file is empty."""
-
-    def __init__(self, path, columns):
-        self.file = open(path, "a", newline="")
-        self.writer = csv.writer(self.file)
-        if self.file.tell() == 0:
-            self.writer.writerow(columns)
-            self.file.flush()
-
-    def write(self, rows):
-        self.writer.writerows(rows)
-        self.file.flush()
-
-    def close(self):
-        self.file.close()
-
-
-BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",
-                "normalized_bias_std")
-
-
-class BiasMeter:
-    """The critics' estimation bias (Section 5.4, Figs. 6-7) in REDQ's setting, into bias.csv and TensorBoard.
-
-    Fresh episodes of the current stochastic policy run in the meter's own envs (never the training or
-    evaluation envs) until termination or 1000 steps; their first 350 states, in episode order, until there are
-    M, each with the discounted return-to-go with the entropy bonus (soft_returns_to_go), are the measured
-    states. bias = the ensemble mean Q(s, a) of the action taken - that return. (REDQ keeps every state of
-    the episode that passes M; this keeps exactly M.) The episodes' seeds and noise come from the meter's own
-    generator, so measuring never changes the run it measures.
-    """
-
-    def __init__(self, env_id, num_states, gamma, seed, path):
-        self.env_id, self.num_states, self.gamma = env_id, num_states, gamma
-        self.envs = []  # made as needed (at most M), then reused
-        self.generator = torch.Generator().manual_seed(seed)
-        self.measurements, self.last = 0, (None, {})  # the last (global_step, statistics)
-        self.log = CsvLog(path, BIAS_COLUMNS)
-
-    def _envs(self, n):
-        while len(self.envs) < n:
-            self.envs.append(gym.make(self.env_id))
-        return self.envs[:n]
-
-    @torch.no_grad()
-    def measure(self, actor, qf, alpha):
-        """Returns each measured state's ensemble mean Q(s, a) and its soft Monte-Carlo return (numpy [M])."""
-        device = actor.action_scale.device
-        obs, actions, returns = [], [], []
-        per_episode = BIAS_STATES_PER_EPISODE  # the states an episode gives, as the last round's episodes did
-        while len(returns) < self.num_states:
-            needed = self.num_states - len(returns)
-            n = min(math.ceil(needed / per_episode), self.num_states)  # enough episodes, in one lockstep round
-            seeds = torch.randint(2**31, (n,), generator=self.generator).tolist()
-            generators = [torch.Generator().manual_seed(seed) for seed in seeds]
-            rollouts = episode_rollouts(self._envs(n), lambda x, noise: actor.get_action(x, noise)[:2], seeds,
-                                        generators, BIAS_STATES_PER_EPISODE, BIAS_MAX_EPISODE_STEPS, device)
-            for episode_obs, episode_actions, rewards, log_probs in zip(*rollouts):
-                obs += episode_obs
-                actions += episode_actions
-                returns += soft_returns_to_go(rewards, log_probs, alpha, self.gamma)[:BIAS_STATES_PER_EPISODE].tolist()
-            per_episode = max(1, min(BIAS_STATES_PER_EPISODE, sum(len(o) for o in rollouts[0]) // n))
-        m = self.num_states
-        obs = torch.as_tensor(np.stack(obs[:m]), dtype=torch.float32, device=device)
-        actions = torch.as_tensor(np.stack(actions[:m]), dtype=torch.float32, device=device)
-        return qf(obs, actions).mean(dim=1).double().cpu().numpy(), np.array(returns[:m])
-
-    def record(self, global_step, agent, writer):
-        stats = bias_statistics(*self.measure(agent.actor, agent.qf, float(agent.alpha)))
-        self.log.write([[global_step, *stats.values()]])
-        for name, value in stats.items():
-            writer.add_scalar(f"bias/{name}", value, global_step)
-        self.measurements, self.last = self.measurements + 1, (global_step, stats)
-        return stats
-
-    def scalars_at(self, global_step):
-        """The TensorBoard scalars of the measurement at `global_step`, if the last one was there."""
-        step, stats = self.last
-        return {f"bias/{name}": value for name, value in stats.items()} if step == global_step else {}
-
-    def state_dict(self):
-        return {"generator": self.generator.get_state(), "measurements": self.measurements,
-                "last_step": self.last[0], "last_stats": {k: float(v) for k, v in self.last[1].items()}}
-
-    def load_state_dict(self, state):
-        self.generator.set_state(state["generator"])
-        self.measurements, self.last = state["measurements"], (state["last_step"], state["last_stats"])
-
-    def close(self):
-        self.log.close()
-        for env in self.envs:
-            env.close()
-
-
-FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
-
-
-class FamiliarityTracker:
-    """Fig. 4 in a real run: the replay count and familiarity of chosen buffer slots, into familiarity.csv.
-
-    A row per filled tracked slot: `transition` is the add number of the transition now in it (index +
-    k * capacity), so a slot refilled after eviction shows a new value and its count restarts from 0.
-    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max, and 0 while count is 0: the first
-    draw gives F = 0 whatever c_max is (Fig. 4's curves start there), and `count` tells "never drawn" from
-    "drawn once". Reading it changes nothing.
-    """
-
-    def __init__(self, indices, path):
-        self.indices = torch.tensor(sorted(set(indices)), dtype=torch.int64)
-        self.log = CsvLog(path, FAMILIARITY_COLUMNS)
-
-    def record(self, global_step, rb):
-        added, counts, c_max = rb.slots(self.indices)
-        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else 0.0]
-                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
-
-    def close(self):
-        self.log.close()
-
-
-def log_familiarity_distribution(writer, familiarity, global_step):
-    """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
-    writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
-    levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
-    for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
-        writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
-
-
-class TrainingDiverged(Exception):
-    pass
-
-
-def stop_if_diverged(nonfinite, global_step, run_dir):
-    """Reads the device-side flag set by any NaN or inf loss (one host sync)."""
-    if nonfinite.item():
-        raise TrainingDiverged(f"training diverged by step {global_step}: a critic or actor loss is NaN or inf "
-                               f"(the logs so far are in {run_dir})")
-
-
-class Preempted(Exception):
-    """SIGTERM (what Slurm sends before a preemption or at the time limit) stopped the run after a whole step."""
-
-    def __init__(self, step, run_dir, checkpointed):
-        self.exit_code = EXIT_REQUEUE if checkpointed else EXIT_SIGTERM
-        super().__init__(f"preempted (SIGTERM) after step {step}: checkpoint written; continue with --resume {run_dir}"
-                         if checkpointed else f"terminated (SIGTERM) after step {step}, no checkpoint "
-                         f"(--checkpoint-frequency 0); the logs and evaluations.csv written so far are kept")
-
-
-class Sigterm:
-    """Set by the SIGTERM handler main() installs; the training loop stops after the step it is in."""
-    received = False
-
-    @classmethod
-    def handle(cls, signum, frame):
-        cls.received = True
-
-
-def checkpoint_due(step, args, stopping):
-    k = args.checkpoint_frequency
-    return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
-
-
-def write_atomically(path, write):
-    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a crash
-    finally:
-        os.close(dir_fd)
-
-
-def write_json(path, obj):
-    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
-
-
-def global_rng_state():
-    np_state = np.random.get_state(legacy=False)
-    np_state["state"]["key"] = np_state["state"]["key"].tolist()  # plain ints, for torch.load(weights_only=True)
-    return {"python": random.getstate(), "numpy": np_state, "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
-
-
-def set_global_rng_state(state):
-    random.setstate(state["python"])
-    np_state = state["numpy"]
-    np.random.set_state({**np_state, "state": {**np_state["state"],
-                                               "key": np.array(np_state["state"]["key"], dtype=np.uint32)}})
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and len(state["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def training_state(global_step, args, components, loop):
-    """Everything the rest of the run depends on, as tensors and plain types: every component's state_dict()
-    (agent, buffer, envs), the training loop's own variables and every global RNG."""
-    return {"script": SCRIPT, "global_step": global_step, "args": asdict(args),
-            "torch_threads": torch.get_num_threads(), "rng": global_rng_state(), "loop": loop,
-            **{name: obj.state_dict() for name, obj in components.items()}}
-
-
-def save_checkpoint(path, state):
-    write_atomically(path, lambda f: torch.save(state, f))
-
-
-def load_checkpoint(run_dir, args):
-    """The run's checkpoint, refused if another script wrote it or it was made with other flags."""
-    path = os.path.join(run_dir, CHECKPOINT)
-    if not os.path.isfile(path):
-        raise UsageError(f"--resume {run_dir}: no {CHECKPOINT} there (the run had --checkpoint-frequency 0, "
-                         "or stopped before its first checkpoint)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as e:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
-        other = ckpt.get("script") if isinstance(ckpt, dict) else None
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {SCRIPT}")
-    same = {f.name for f in fields(Args)} - {"total_timesteps", "resume"}
-    changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
-    if changed:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was made with other values of {', '.join(changed)} "
-                         "than its args.json")
-    if ckpt["global_step"] > args.total_timesteps:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} is at step {ckpt['global_step']}, beyond "
-                         f"--total-timesteps {args.total_timesteps}")
-    return ckpt
-
-
-def restore_training_state(ckpt, components, device):
-    """Loads `ckpt` into the components (the envs replay to where they were); returns (global step, loop variables)."""
-    for name, obj in components.items():
-        obj.load_state_dict(ckpt[name])
-    set_global_rng_state(ckpt["rng"])  # last: nothing after it may draw
-    if ckpt["torch_threads"] != torch.get_num_threads():
-        print(f"warning: the run used {ckpt['torch_threads']} torch threads and resumes with "
-              f"{torch.get_num_threads()}: on the CPU it will not match an uninterrupted run", file=sys.stderr)
-    loop = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in ckpt["loop"].items()}
-    return ckpt["global_step"], loop
-
-
-def resume_args(args: Args, argv) -> Args:
-    """The resumed run's Args: its args.json under the command line's flags, refused where they contradict it
-    (only --total-timesteps may change, and only grow; --run-name may be given if it names the folder)."""
-    run_dir = args.resume
-    path = os.path.join(run_dir, "args.json")
-    if not os.path.isfile(path):
-        raise UsageError(f"--resume {run_dir}: no args.json there (not a run folder)")
-    with open(path) as f:
-        saved = json.load(f)
-    if saved.get("script") != SCRIPT:
-        raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {SCRIPT}")
-    try:
-        # JSON turns tuples (--track-indices) into lists
-        saved_args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
-    except TypeError as e:
-        raise UsageError(f"--resume {run_dir}: its args.json does not fit {SCRIPT}'s flags ({e})") from None
-    given = tyro.cli(Args, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
-    for f in fields(Args):
-        old, new = getattr(saved_args, f.name), getattr(given, f.name)
-        if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
-            continue
-        if f.name == "run_name" and new == os.path.basename(os.path.normpath(run_dir)):
-            given.run_name = old
-            continue
-        raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
-                         "keeps its flags, except --total-timesteps, which may grow")
-    return given
-
-
-def open_evaluations(run_dir, rows):
-    """evaluations.csv holding the header and `rows`, open for appending (a resume drops the rows after its
-    checkpoint)."""
-    path, text = f"{run_dir}/evaluations.csv", io.StringIO()
-    csv.writer(text).writerows([["global_step", "return_mean", "return_std", "length_mean"], *rows])
-    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
-    eval_file = open(path, "a", newline="")
-    return eval_file, csv.writer(eval_file)
-
-
-def resume_tensorboard(run_dir, step, scalars):
-    """A writer that hides what the interrupted run logged from `step` on (it is recomputed). `scalars` were
-    logged at `step` itself before the checkpoint (an evaluation, a bias measurement), but purge_step hides them
-    too, so they are logged again."""
-    writer = SummaryWriter(run_dir, purge_step=step)
-    for tag, value in scalars.items():
-        writer.add_scalar(tag, value, step)
-    return writer
-
-
-def keep_rows_through(path, step):
-    """Rewrites the CSV at `path` (if any) without its rows after global step `step`, which a resume recomputes."""
-    if not os.path.exists(path):
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    text = io.StringIO()
-    # a row cut short by the kill has fewer fields than the header: drop it too
-    csv.writer(text).writerows([rows[0], *(r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step)])
-    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
-
-
-def remove_if_present(*paths):
-    for path in paths:
-        if os.path.exists(path):
-            os.remove(path)
-
 
 def train(args: Args):
-    run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir, ckpt = f"runs/{run_name}", None
-    if args.resume is not None:
-        run_dir, run_name = args.resume, os.path.basename(os.path.normpath(args.resume))
-        ckpt = load_checkpoint(run_dir, args)
-    elif os.path.exists(run_dir):  # never write into another run's logs
-        raise UsageError(f"{run_dir} already exists: choose another --run-name" if args.run_name else
-                         f"{run_dir} already exists: a run with this env, name and seed started this second")
+    run = Run(args, SCRIPT)  # runs/{run_name} (or the --resume folder, with its checkpoint)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    try:
-        env = make_env(args.env_id, args.seed, args.capture_video, run_name)()
-        eval_env = make_env(args.env_id, args.seed + 100)()
-    except (gym.error.Error, ImportError) as e:  # ImportError: an id "module:Env" naming a missing module
-        raise UsageError(f"--env-id {args.env_id}: {e}") from None
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise UsageError(f"--env-id {args.env_id} has {type(env.action_space).__name__} actions; AEQ-SAC needs "
-                         "continuous (Box) actions")
-    if not isinstance(env.observation_space, gym.spaces.Box):
-        raise UsageError(f"--env-id {args.env_id} has {type(env.observation_space).__name__} observations; "
-                         "AEQ-SAC needs flat (Box) observations")
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise UsageError("--track needs wandb: pip install wandb") from None
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, monitor_gym=True, save_code=True)
-
+    env = make_env(args.env_id, args.seed, args.capture_video, run.name)()
+    eval_env = make_env(args.env_id, args.seed + 100)()
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQSAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-    components = {"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}  # what a checkpoint saves and restores
-    os.makedirs(run_dir, exist_ok=True)
-    if ckpt is not None:  # the instruments append to their CSVs: first drop what came after the checkpoint
-        keep_rows_through(f"{run_dir}/bias.csv", ckpt["global_step"])
-        keep_rows_through(f"{run_dir}/familiarity.csv", ckpt["global_step"])
-    bias_meter = tracker = None
-    if args.bias_eval_frequency:
-        bias_meter = components["bias_meter"] = BiasMeter(args.env_id, args.bias_eval_states, args.gamma,
-                                                          args.seed + BIAS_SEED_OFFSET, f"{run_dir}/bias.csv")
-    if args.track_indices:
-        tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
-
+    instruments = Instruments(args, run.dir, FreshEpisodeBiasMeter)  # bias.csv and familiarity.csv, if asked for
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
-    nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read only when logging or evaluating
-    stats, eval_rows, start_step, wall_time = {}, [], 0, 0.0
-    if ckpt is not None:
-        start_step, loop = restore_training_state(ckpt, components, device)
-        obs, eval_rows, nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
-        wall_time = loop["wall_time_s"]
-        remove_if_present(f"{run_dir}/{FINAL}", f"{run_dir}/{CHECKPOINT}.tmp")
-        relog = {"eval/return_mean": eval_rows[-1][1]} if eval_rows and eval_rows[-1][0] == start_step else {}
-        if bias_meter is not None:
-            relog.update(bias_meter.scalars_at(start_step))
-        writer = resume_tensorboard(run_dir, start_step, relog)
-    else:
-        writer = SummaryWriter(run_dir)
-        writer.add_text("hyperparameters",
-                        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
-    write_json(f"{run_dir}/args.json", {"script": SCRIPT, "args": asdict(replace(args, resume=None))})
-    eval_file, eval_csv = open_evaluations(run_dir, eval_rows)
+    # what a checkpoint saves; resuming restores them and returns the observation the run stopped at
+    obs = run.start({"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, obs, instruments, device)
 
-    start_time = time.time() - wall_time
-    progress = tqdm(range(start_step, args.total_timesteps), initial=start_step, total=args.total_timesteps,
-                    disable=not sys.stdout.isatty(), mininterval=1.0)
-    try:
-        for global_step in progress:
+    with run:  # closes the logs, the instruments and the envs however the loop ends
+        for global_step in run.steps():
             if global_step < args.learning_starts:
                 action = env.action_space.sample()
             else:
@@ -1063,93 +500,35 @@ def train(args: Args):
                     action, _, _ = agent.actor.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
                     action = action[0].cpu().numpy()
             obs, episode = step_env(env, obs, action, rb)
-            if episode is not None:
-                writer.add_scalar("charts/episodic_return", episode["r"], global_step)
-                writer.add_scalar("charts/episodic_length", episode["l"], global_step)
-                progress.set_postfix(episodic_return=f"{float(episode['r']):.1f}", refresh=False)
+            run.log_episode(global_step, episode)
 
             if global_step >= args.learning_starts:
                 # G critic updates per environment step (UTD), each on a fresh batch that counts toward familiarity;
                 # the policy and alpha every policy_frequency-th and at the last one (REDQ's policy_update_delay)
                 for update in range(args.utd_ratio):
                     data = rb.sample(args.batch_size)
-                    stats.update(agent.update_critics(data))
-                    nonfinite |= ~torch.isfinite(stats["losses/qf_loss"])
+                    stats = agent.update_critics(data)
                     if (update + 1) % args.policy_frequency == 0 or update == args.utd_ratio - 1:
                         stats.update(agent.update_actor_and_alpha(data))
-                        nonfinite |= ~torch.isfinite(stats["losses/actor_loss"])
                     agent.update_targets()
-                if global_step % LOG_EVERY == 0:
-                    stop_if_diverged(nonfinite, global_step, run_dir)
-                    for name, value in stats.items():
-                        writer.add_scalar(name, value.item(), global_step)
-                    writer.add_scalar("aeq/max_count", rb.max_count.item(), global_step)
-                    log_familiarity_distribution(writer, data.familiarity, global_step)
-                    sps = int(global_step / (time.time() - start_time))
-                    writer.add_scalar("charts/SPS", sps, global_step)
+                    run.record(stats)
+                run.log_training(global_step, rb, data)
 
-            if (global_step + 1) % args.eval_frequency == 0:
-                stop_if_diverged(nonfinite, global_step, run_dir)  # never evaluate (and record) a diverged policy
-                returns, lengths = evaluate(agent.actor, eval_env, args.eval_episodes, device)
-                eval_rows.append([global_step + 1, float(returns.mean()), float(returns.std()), float(lengths.mean())])
-                eval_csv.writerow(eval_rows[-1])
-                eval_file.flush()
-                writer.add_scalar("eval/return_mean", returns.mean(), global_step + 1)
-            if bias_meter is not None and (global_step + 1) % args.bias_eval_frequency == 0:
-                stop_if_diverged(nonfinite, global_step, run_dir)  # a NaN policy would drive the simulators
-                bias_meter.record(global_step + 1, agent, writer)
-            if tracker is not None and (global_step + 1) % args.track_frequency == 0:
-                tracker.record(global_step + 1, rb)
-
-            stopping = Sigterm.received  # read once: a SIGTERM landing after this is handled after the next step
-            if checkpoint_due(global_step + 1, args, stopping):
-                writer.flush()  # the logs up to the checkpoint are on disk before it is
-                loop = {"obs": torch.as_tensor(obs), "evaluations": eval_rows, "nonfinite": nonfinite,
-                        "wall_time_s": time.time() - start_time}
-                save_checkpoint(f"{run_dir}/{CHECKPOINT}", training_state(global_step + 1, args, components, loop))
-            if stopping:
-                raise Preempted(global_step + 1, run_dir, checkpointed=args.checkpoint_frequency > 0)
-
-        stop_if_diverged(nonfinite, args.total_timesteps, run_dir)
-        # the paper's score: the mean of the last 10 evaluations
-        final_score = float(np.mean([row[1] for row in eval_rows[-10:]]))
-        writer.add_scalar("eval/final_score", final_score, args.total_timesteps)
-        print(f"final score (mean of the last {min(10, len(eval_rows))} evaluations): {final_score:.2f}")
-        if args.save_model:
-            model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-            torch.save({"args": asdict(args), "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(),
-                        "log_alpha": agent.log_alpha.detach().cpu()}, model_path + ".tmp")
-            os.replace(model_path + ".tmp", model_path)  # never leave a half-written checkpoint
-            print(f"model saved to {model_path}")
-        write_json(f"{run_dir}/{FINAL}", {"final_score": final_score, "global_step": args.total_timesteps,
-                                          "wall_time_s": time.time() - start_time})  # last: it marks the run done
-        return final_score
-    finally:
-        progress.close()
-        eval_file.close()
-        for instrument in (bias_meter, tracker):
-            if instrument is not None:
-                instrument.close()
-        writer.close()
-        env.close()
-        eval_env.close()
+            if run.evaluation_due(global_step + 1):
+                run.log_evaluation(global_step + 1, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+            instruments.maybe_record(global_step + 1, agent, rb, run)
+            run.maybe_checkpoint(global_step + 1, obs)  # and stops the run after a SIGTERM
+        return run.finish({"actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(),
+                           "log_alpha": agent.log_alpha.detach().cpu()})
 
 
 def main():
-    signal.signal(signal.SIGTERM, Sigterm.handle)
-    args = tyro.cli(Args)
-    try:
+    with exit_codes():  # bad input and divergence: one line and exit 1; SIGTERM: 75 after a checkpoint, else 143
+        args = tyro.cli(Args)
         if args.resume is not None:
-            args = resume_args(args, sys.argv[1:])
+            args = resume_args(args, sys.argv[1:], SCRIPT)  # the run's own flags, from its args.json
         check_args(args)
         train(args)
-    except (UsageError, TrainingDiverged) as e:
-        sys.exit(f"error: {e}")
-    except Preempted as e:
-        print(e, file=sys.stderr)
-        sys.exit(e.exit_code)
-    except KeyboardInterrupt:
-        sys.exit("interrupted: the logs and evaluations.csv written so far are kept")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The cost of one bias measurement (aeq_td3.BiasMeter) against the training between two measurements.
+"""The cost of one bias measurement (aeq_utils.bias.RestoredStateBiasMeter, TD3's setting) against the training between two measurements.
 
     python benchmarks/bias_cost.py      # the paper's size, M = 1000 states, horizon 1000: ~10 min on 2 cores
     python benchmarks/bias_cost.py --states 8 --horizon 10 --train-steps 5 --rounds 1   # smoke run
@@ -20,6 +20,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import aeq_td3  # noqa: E402
+from aeq_utils.bias import BIAS_HORIZON, RestoredStateBiasMeter  # noqa: E402
+from aeq_utils.sim_state import sim_state_size  # noqa: E402
 from benchmarks.speed import ENV_ID, Runner, interleaved, machine  # noqa: E402
 
 
@@ -27,7 +29,7 @@ def measured_buffer(num, seed):
     """`num` random-action HalfCheetah transitions with their simulator states, as --bias-eval-frequency stores."""
     env = aeq_td3.make_env(ENV_ID, seed)()
     rb = aeq_td3.ReplayBuffer(num, *env.observation_space.shape, *env.action_space.shape,
-                              sim_state_dim=aeq_td3.sim_state_size(env))
+                              sim_state_dim=sim_state_size(env))
     obs, _ = env.reset(seed=seed)
     for _ in range(num):
         obs, _ = aeq_td3.step_env(env, obs, env.action_space.sample(), rb)
@@ -37,7 +39,7 @@ def measured_buffer(num, seed):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--states", type=int, default=1000, help="M, the states of one measurement (the paper's 1000)")
-    p.add_argument("--horizon", type=int, default=aeq_td3.BIAS_HORIZON, help="rollout steps per state")
+    p.add_argument("--horizon", type=int, default=BIAS_HORIZON, help="rollout steps per state")
     p.add_argument("--frequency", type=int, default=50_000, help="training steps between two measurements (the paper's)")
     p.add_argument("--train-steps", type=int, default=500, help="learning-phase steps timed per round")
     p.add_argument("--rounds", type=int, default=2, help="timed rounds (after one warm-up round of training only)")
@@ -56,7 +58,7 @@ def main(argv=None):
     rb = measured_buffer(args.prefill, args.seed)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        meter = aeq_td3.BiasMeter(ENV_ID, args.states, 0.99, args.seed, f"{tmp}/bias.csv", horizon=args.horizon)
+        meter = RestoredStateBiasMeter(ENV_ID, args.states, 0.99, args.seed, f"{tmp}/bias.csv", horizon=args.horizon)
         setup_s = time.perf_counter() - start
         runner.run(args.train_steps)  # warm-up
 
@@ -69,7 +71,7 @@ def main(argv=None):
                 torch.cuda.synchronize()
             return time.perf_counter() - wall, time.process_time() - cpu
 
-        measurement = lambda: timed(lambda: meter.measure(runner.agent.actor, runner.agent.qf, rb))  # noqa: E731
+        measurement = lambda: timed(lambda: meter.measure(runner.agent, rb))  # noqa: E731
         training = lambda: timed(lambda: runner.run(args.train_steps))  # noqa: E731
         measured, trained = interleaved([measurement, training], args.rounds, warmup=0)
         meter.close()

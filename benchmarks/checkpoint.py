@@ -24,6 +24,8 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
+from aeq_utils.checkpoint import (CHECKPOINT, load_checkpoint, restore_training_state, save_checkpoint,  # noqa: E402
+                                  training_state)
 
 ENV_ID, STORED, EPISODE_STEPS = "HalfCheetah-v5", 1_000_000, 999
 
@@ -49,9 +51,7 @@ def setup(algo, device):
     for _ in range(EPISODE_STEPS):
         obs, _, _, _, _ = env.step(env.action_space.sample())
     loop = {"obs": torch.as_tensor(obs), "evaluations": [[5000 * (i + 1), 1.0, 0.5, 1000.0] for i in range(200)],
-            "nonfinite": torch.zeros((), dtype=torch.bool, device=device), "wall_time_s": 1.0}
-    if hasattr(algo, "AEQTD3"):
-        loop["actor_loss"] = None
+            "nonfinite": torch.zeros((), dtype=torch.bool, device=device), "latest": {}, "wall_time_s": 1.0}
     return args, {"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, loop
 
 
@@ -67,18 +67,18 @@ def main():
     device = torch.device("cuda" if opts.cuda else "cpu")
     args, components, loop = setup(algo, device)
     run_dir = tempfile.mkdtemp(prefix="checkpoint-benchmark-", dir=opts.dir)
-    path = os.path.join(run_dir, algo.CHECKPOINT)
+    path = os.path.join(run_dir, CHECKPOINT)
     times = {"gather": [], "write": [], "resume": []}
     try:
         for _ in range(opts.rounds):
             t0 = time.perf_counter()
-            state = algo.training_state(STORED, args, components, loop)
+            state = training_state(algo.SCRIPT, STORED, args, components, loop)
             t1 = time.perf_counter()
-            algo.save_checkpoint(path, state)
+            save_checkpoint(path, state)
             t2 = time.perf_counter()
             del state
-            ckpt = algo.load_checkpoint(run_dir, args)
-            algo.restore_training_state(ckpt, components, device)
+            ckpt = load_checkpoint(run_dir, args, algo.SCRIPT)
+            restore_training_state(ckpt, components, device)
             t3 = time.perf_counter()
             del ckpt
             for name, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2)):

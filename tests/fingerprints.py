@@ -97,10 +97,13 @@ def recorded():
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--record", action="store_true", help="write this machine's fingerprints")
+    parser.add_argument("--only", default="", help="compare only the cases whose name contains this")
     args = parser.parse_args()
-    got = {name: run_case(*case) for name, case in cases().items()}
+    got = {name: run_case(*case) for name, case in cases().items() if args.only in name}
     if args.record:
         table = json.loads(FILE.read_text()) if FILE.exists() else {}
+        if args.only:
+            sys.exit("error: --record records every case (drop --only)")
         table[machine_key()] = got
         FILE.write_text(json.dumps(table, indent=1, sort_keys=True) + "\n")
         print(f"recorded {len(got)} cases for {machine_key()} in {FILE}")

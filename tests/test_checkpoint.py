@@ -314,7 +314,7 @@ def test_bad_checkpoint_flags_fail_before_training(algo, base_args, tmp_path, mo
 CHILD = """
 import os, sys, time, torch
 sys.path.insert(0, {root!r})
-import {script} as m
+from aeq_utils import checkpoint as m
 m.save_checkpoint(sys.argv[1], {{"version": 1, "w": torch.arange(10)}})
 def stall(fd):  # the second checkpoint's bytes are in the temporary file, not yet synced or renamed
     print("writing", flush=True)
@@ -324,9 +324,9 @@ m.save_checkpoint(sys.argv[1], {{"version": 2, "w": torch.zeros(10**6)}})
 """
 
 
-def test_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(script_name, tmp_path):
+def test_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(tmp_path):
     path = tmp_path / "checkpoint.pt"
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(root=str(ROOT), script=script_name), str(path)],
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(root=str(ROOT)), str(path)],
                              env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "writing", child.stderr.read()

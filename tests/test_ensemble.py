@@ -7,6 +7,8 @@ import pytest
 import torch
 import torch.nn as nn
 
+from aeq_utils import kernels
+
 from conftest import capture_step_grads, perturb, random_batch
 
 OBS_DIM, ACT_DIM, N = 5, 2, 4
@@ -68,24 +70,54 @@ def test_gradients_match_per_critic_reference(algo):
     torch.testing.assert_close(act_e.grad, act_r.grad, rtol=1e-4, atol=1e-5)
 
 
-def test_backward_passes_gradcheck(algo):
-    # finite differences in float64 on a small ensemble, for every input, and for the inputs alone (the actor's
-    # update, critics frozen) and the parameters alone (the critics' update)
+def test_fused_kernel_passes_gradcheck(td3):
+    # aeq_utils.kernels' hand-written backward against finite differences in float64 on a small ensemble, for
+    # every input, and for the inputs alone (the actor's update, critics frozen) and the parameters alone (the
+    # critics' update)
     torch.manual_seed(0)
-    ens = algo.CriticEnsemble(3, 4, 2, hidden=5).double()
+    ens = td3.CriticEnsemble(3, 4, 2, hidden_sizes=(5, 5)).double()
     obs = torch.randn(6, 4, dtype=torch.float64)
     act = torch.rand(6, 2, dtype=torch.float64) * 2 - 1
     params = [*ens.weights, *ens.biases]
 
     def f(obs, act, *ps):
         w, b = ps[:3], ps[3:]
-        return algo.EnsembleMLP.apply(obs, act, w[0], b[0], w[1], b[1], w[2], b[2])
+        return kernels.EnsembleMLP.apply(obs, act, w[0], b[0], w[1], b[1], w[2], b[2])
 
     for wanted in ("all", "inputs", "params"):
         tensors = [obs.clone(), act.clone(), *[p.detach().clone() for p in params]]
         for j, t in enumerate(tensors):
             t.requires_grad_(wanted == "all" or (wanted == "inputs") == (j < 2))
         assert torch.autograd.gradcheck(f, tensors)
+
+
+@pytest.mark.parametrize("hidden_sizes", [(256, 256), (7, 5), (6,), (5, 4, 3)])
+def test_readable_forward_is_what_the_fused_kernel_computes(algo, hidden_sizes):
+    """The stock critic runs through aeq_utils.kernels; CriticEnsemble.layers is its readable definition. If this
+    fails after an edit of `layers`, set FUSED_CRITIC = False in the script (the kernel only knows the stock net)."""
+    assert algo.FUSED_CRITIC  # the default path is the fast one
+    torch.manual_seed(0)
+    ens = algo.CriticEnsemble(4, 6, 3, hidden_sizes=hidden_sizes).double()
+    assert ens.fused == (len(hidden_sizes) == 2)  # the kernel only where it applies
+    obs = torch.randn(9, 6, dtype=torch.float64)
+    act = torch.rand(9, 3, dtype=torch.float64) * 2 - 1
+    upstream = torch.linspace(-1, 1, 36, dtype=torch.float64).reshape(9, 4)
+
+    def q_and_grads(fused):
+        ens.fused = fused
+        ens.zero_grad()
+        a = act.clone().requires_grad_(True)
+        q = ens(obs, a)
+        (q * upstream).sum().backward()
+        return q.detach(), [a.grad, *[p.grad.clone() for p in ens.parameters()]]
+
+    q, grads = q_and_grads(fused=False)
+    assert q.shape == (9, 4)
+    if len(hidden_sizes) == 2:
+        q_fused, grads_fused = q_and_grads(fused=True)
+        torch.testing.assert_close(q_fused, q, rtol=1e-12, atol=1e-12)
+        for g_fused, g in zip(grads_fused, grads):
+            torch.testing.assert_close(g_fused, g, rtol=1e-10, atol=1e-12)
 
 
 def test_critics_are_independent_at_init(algo):

@@ -11,12 +11,18 @@ import sys
 from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 
+from types import SimpleNamespace
+
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from aeq_utils import bias as bias_meters, instruments
+from aeq_utils.sim_state import set_sim_state, sim_state_size
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +54,7 @@ def collect(algo, env_id, steps, seed=0):
     """`steps` random-action transitions stored by step_env (episodes end and reset in between)."""
     env = gym.wrappers.RecordEpisodeStatistics(RecordSteps(gym.make(env_id)))  # as make_env's envs
     rb = algo.ReplayBuffer(steps, *env.observation_space.shape, *env.action_space.shape,
-                           sim_state_dim=algo.sim_state_size(env))
+                           sim_state_dim=sim_state_size(env))
     env.action_space.seed(seed)
     obs, _ = env.reset(seed=seed)
     for _ in range(steps):
@@ -63,12 +69,12 @@ def test_restored_state_reproduces_the_stored_next_observation_exactly(td3, env_
     env, rb = collect(algo, env_id, 300)
     sim = gym.make(env_id).unwrapped
     for i in range(len(rb)):
-        algo.set_sim_state(sim, rb.sim_states[i])
+        set_sim_state(sim, rb.sim_states[i])
         next_obs, reward, *_ = sim.step(rb.actions[i].numpy())
         np.testing.assert_array_equal(next_obs, env.next_obs[i], err_msg=f"transition {i}")
         assert reward == env.rewards[i]
         # the observation of the restored state is the stored one (the buffer keeps float32)
-        algo.set_sim_state(sim, rb.sim_states[i])
+        set_sim_state(sim, rb.sim_states[i])
         np.testing.assert_array_equal(sim._get_obs().astype(np.float32), rb.obs[i].numpy())
 
 
@@ -94,7 +100,7 @@ def test_mc_return_matches_hand_computation_and_batches_the_policy(td3):
         batch_sizes.append(len(obs))
         return torch.zeros(len(obs), 1)
 
-    returns = algo.discounted_returns(sims, policy, torch.zeros(len(sims), 1), gamma, horizon)
+    returns = bias_meters.discounted_returns(sims, policy, torch.zeros(len(sims), 1), gamma, horizon)
     expected = [sum(2.0 * gamma**t for t in range(min(n, horizon))) for n in lengths]
     np.testing.assert_allclose(returns, expected, rtol=1e-12)
     # one policy call per step, for all simulators still running
@@ -113,57 +119,92 @@ def test_batched_rollout_equals_one_state_at_a_time(td3):
     def restored():
         sims = [gym.make("Hopper-v5").unwrapped for _ in picks]
         for sim, i in zip(sims, picks):
-            algo.set_sim_state(sim, rb.sim_states[i])
+            set_sim_state(sim, rb.sim_states[i])
         return sims
 
     obs = rb.obs[picks]
-    batched = algo.discounted_returns(restored(), policy, obs, 0.99, 300)
-    single = [algo.discounted_returns([sim], policy, obs[j:j + 1], 0.99, 300)[0] for j, sim in enumerate(restored())]
+    batched = bias_meters.discounted_returns(restored(), policy, obs, 0.99, 300)
+    single = [bias_meters.discounted_returns([sim], policy, obs[j:j + 1], 0.99, 300)[0] for j, sim in enumerate(restored())]
     np.testing.assert_array_equal(batched, single)
     assert len(set(batched.tolist())) == len(picks)  # the states really differ
 
 
-def test_bias_statistics_by_hand(algo):
+def test_bias_statistics_by_hand():
     q = np.array([10.0, -5.0, 3.0, 40.0])
     returns = np.array([5.0, -20.0, 0.0, 50.0])
-    stats = algo.bias_statistics(q, returns)
+    stats = bias_meters.bias_statistics(q, returns)
     bias = np.array([5.0, 15.0, 3.0, -10.0])
     normalized = bias / np.array([10.0, 20.0, 10.0, 50.0])  # max(|return|, 10)
-    assert list(stats) == list(algo.BIAS_COLUMNS[1:])
+    assert list(stats) == list(bias_meters.BIAS_COLUMNS[1:])
     np.testing.assert_allclose([stats["q_mean"], stats["mc_return_mean"], stats["bias_mean"], stats["bias_std"]],
                                [q.mean(), returns.mean(), bias.mean(), bias.std()])
     np.testing.assert_allclose([stats["normalized_bias_mean"], stats["normalized_bias_std"]],
                                [normalized.mean(), normalized.std()])
 
 
+def restore_by_hand(sim, state):
+    """The stored simulator state written field by field into a fresh simulator (not through mj_setState)."""
+    m, d = sim.model, sim.data
+    sizes = [("qpos", m.nq), ("qvel", m.nv), ("act", m.na), ("qacc_warmstart", m.nv)]  # mjSTATE_* order
+    offset = 0
+    for name, size in sizes:
+        getattr(d, name)[:] = state[offset:offset + size]
+        offset += size
+    assert offset == len(state)
+    mujoco.mj_forward(m, d)
+
+
+def rollout_by_hand(sim, actor, obs, gamma, horizon):
+    """One state's discounted return, one action at a time."""
+    ret, discount = 0.0, 1.0
+    for _ in range(horizon):
+        with torch.no_grad():
+            action = actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+        obs, reward, terminated, _, _ = sim.step(action)
+        ret += discount * reward
+        discount *= gamma
+        if terminated:
+            break
+    return ret
+
+
 def test_bias_meter_measures_without_touching_the_run(td3, tmp_path):
     torch.manual_seed(0)
     env, rb = collect(td3, "Hopper-v5", 150)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = td3.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
-    qf = td3.CriticEnsemble(3, obs_dim, act_dim)
+    agent = SimpleNamespace(actor=td3.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high),
+                            qf=td3.CriticEnsemble(3, obs_dim, act_dim))
     for _ in range(5):
         rb.sample(16)
     counts, c_max = rb.counts.clone(), rb.max_count.clone()
-    meter = td3.BiasMeter("Hopper-v5", 8, 0.99, seed=5, path=tmp_path / "bias.csv")
+    meter = bias_meters.RestoredStateBiasMeter("Hopper-v5", 8, 0.99, seed=5, path=tmp_path / "bias.csv")
     saved = meter.state_dict()
     torch_state, np_state = torch.get_rng_state(), np.random.get_state()
-    q, returns = meter.measure(actor, qf, rb)
+    q, returns = meter.measure(agent, rb)
     # a measurement is not a replay, and draws from its own generator only
     assert torch.equal(rb.counts, counts) and torch.equal(rb.max_count, c_max)
     assert torch.equal(torch.get_rng_state(), torch_state)
     assert all(np.array_equal(a, b) for a, b in zip(np.random.get_state(), np_state))
-    # the same draws from the saved generator, restored in fresh simulators, give the same numbers
-    idx, obs, states = rb.sample_uncounted(8, torch.Generator().set_state(saved["generator"]))
-    with torch.no_grad():
-        np.testing.assert_allclose(q, qf(obs, actor(obs)).mean(dim=1).numpy(), rtol=1e-6)
-    sims = [gym.make("Hopper-v5").unwrapped for _ in range(8)]
-    for sim, s in zip(sims, states):
-        td3.set_sim_state(sim, s)
-    np.testing.assert_array_equal(returns, td3.discounted_returns(sims, actor, obs, 0.99, td3.BIAS_HORIZON))
-    other = td3.BiasMeter("Hopper-v5", 8, 0.99, seed=99, path=tmp_path / "other.csv")
+    # the states the saved generator draws, each restored by hand in a fresh simulator and rolled out alone with
+    # the deterministic policy, give the meter's Q and returns
+    idx = torch.randint(rb.size, (8,), generator=torch.Generator().set_state(saved["generator"]))
+    expected_q, expected_returns = [], []
+    for i in idx.tolist():
+        sim = gym.make("Hopper-v5").unwrapped
+        sim.reset(seed=0)
+        restore_by_hand(sim, rb.sim_states[i])
+        obs = rb.obs[i].numpy()
+        with torch.no_grad():
+            o = torch.as_tensor(obs)[None]
+            expected_q.append(agent.qf(o, agent.actor(o)).mean().item())
+        expected_returns.append(rollout_by_hand(sim, agent.actor, obs, 0.99, 1000))
+    np.testing.assert_allclose(q, expected_q, rtol=1e-5)
+    np.testing.assert_allclose(returns, expected_returns, rtol=1e-5)
+    assert len(set(np.round(returns, 6))) > 1  # different states, different returns
+    # a meter loaded with the saved state repeats the measurement
+    other = bias_meters.RestoredStateBiasMeter("Hopper-v5", 8, 0.99, seed=99, path=tmp_path / "other.csv")
     other.load_state_dict(saved)
-    np.testing.assert_array_equal(other.measure(actor, qf, rb)[1], returns)
+    np.testing.assert_array_equal(other.measure(agent, rb)[1], returns)
     meter.close()
     other.close()
 
@@ -189,9 +230,9 @@ def test_soft_returns_to_go_by_hand(sac):
     g2 = 3.0
     g1 = 2.0 + gamma * (g2 - alpha * 1.0)
     g0 = 1.0 + gamma * (g1 - alpha * 0.25)
-    np.testing.assert_allclose(sac.soft_returns_to_go(rewards, log_probs, alpha, gamma), [g0, g1, g2], rtol=1e-12)
+    np.testing.assert_allclose(bias_meters.soft_returns_to_go(rewards, log_probs, alpha, gamma), [g0, g1, g2], rtol=1e-12)
     # without the entropy bonus it is the plain discounted return-to-go
-    np.testing.assert_allclose(sac.soft_returns_to_go([2.0] * 4, [7.0] * 4, 0.0, 0.5), [3.75, 3.5, 3.0, 2.0])
+    np.testing.assert_allclose(bias_meters.soft_returns_to_go([2.0] * 4, [7.0] * 4, 0.0, 0.5), [3.75, 3.5, 3.0, 2.0])
 
 
 def test_episode_rollouts_keep_the_first_steps_and_batch_the_policy(sac):
@@ -203,7 +244,7 @@ def test_episode_rollouts_keep_the_first_steps_and_batch_the_policy(sac):
         return noise.clamp(-1, 1), torch.full((len(obs),), -0.5)
 
     gens = [torch.Generator().manual_seed(i) for i in range(4)]
-    obs, actions, rewards, log_probs = sac.episode_rollouts(envs, policy, [0, 1, 2, 3], gens, keep=4, max_steps=8,
+    obs, actions, rewards, log_probs = bias_meters.episode_rollouts(envs, policy, [0, 1, 2, 3], gens, keep=4, max_steps=8,
                                                             device="cpu")
     assert [len(r) for r in rewards] == [1, 3, 6, 8]  # terminated, or cut at max_steps
     assert [len(o) for o in obs] == [1, 3, 4, 4] and [len(a) for a in actions] == [1, 3, 4, 4]
@@ -219,7 +260,7 @@ def test_sac_batched_episodes_equal_one_at_a_time(sac):
     def run(seeds):
         envs = [gym.make("Hopper-v5") for _ in seeds]
         gens = [torch.Generator().manual_seed(s) for s in seeds]
-        return sac.episode_rollouts(envs, policy, seeds, gens, keep=350, max_steps=400, device="cpu")
+        return bias_meters.episode_rollouts(envs, policy, seeds, gens, keep=350, max_steps=400, device="cpu")
 
     seeds = [3, 4, 5, 6]
     batched = run(seeds)
@@ -232,25 +273,26 @@ def test_sac_batched_episodes_equal_one_at_a_time(sac):
 
 def test_sac_bias_meter_measures_without_touching_the_run(sac, tmp_path):
     torch.manual_seed(0)
-    actor = sac.Actor(11, 3, -np.ones(3, dtype=np.float32), np.ones(3, dtype=np.float32))
-    qf = sac.CriticEnsemble(3, 11, 3)
-    meter = sac.BiasMeter("Hopper-v5", 40, 0.99, seed=5, path=tmp_path / "bias.csv")
+    agent = SimpleNamespace(actor=sac.Actor(11, 3, -np.ones(3, dtype=np.float32), np.ones(3, dtype=np.float32)),
+                            qf=sac.CriticEnsemble(3, 11, 3), alpha=0.3)
+    meter = bias_meters.FreshEpisodeBiasMeter("Hopper-v5", 40, 0.99, seed=5, path=tmp_path / "bias.csv")
     saved = meter.state_dict()
     torch_state, np_state = torch.get_rng_state(), np.random.get_state()
-    q, returns = meter.measure(actor, qf, 0.3)
+    q, returns = meter.measure(agent)
     assert q.shape == returns.shape == (40,) and np.isfinite(q).all() and np.isfinite(returns).all()
     assert torch.equal(torch.get_rng_state(), torch_state)
     assert all(np.array_equal(a, b) for a, b in zip(np.random.get_state(), np_state))
     # the next measurement continues the generator; a meter loaded with the saved state repeats this one
-    assert not np.array_equal(meter.measure(actor, qf, 0.3)[1], returns)
-    other = sac.BiasMeter("Hopper-v5", 40, 0.99, seed=99, path=tmp_path / "other.csv")
+    assert not np.array_equal(meter.measure(agent)[1], returns)
+    other = bias_meters.FreshEpisodeBiasMeter("Hopper-v5", 40, 0.99, seed=99, path=tmp_path / "other.csv")
     other.load_state_dict(saved)
-    q2, returns2 = other.measure(actor, qf, 0.3)
+    q2, returns2 = other.measure(agent)
     np.testing.assert_array_equal(returns2, returns)
     np.testing.assert_array_equal(q2, q)
     # the entropy bonus enters the returns: alpha 0 gives other numbers from the same episodes
     other.load_state_dict(saved)
-    assert not np.allclose(other.measure(actor, qf, 0.0)[1], returns)
+    agent.alpha = 0.0
+    assert not np.allclose(other.measure(agent)[1], returns)
     meter.close()
     other.close()
 
@@ -266,7 +308,7 @@ def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_f
     path = tmp_path_factory.mktemp("track") / "familiarity.csv"
     torch.manual_seed(seed)
     rb = algo.ReplayBuffer(capacity, 1, 1)
-    tracker = algo.FamiliarityTracker(tracked, path)
+    tracker = instruments.FamiliarityTracker(tracked, path)
     c_max = {}
     for t in range(steps):
         rb.add(np.array([t]), np.array([0.0]), 0.0, np.array([t + 1]), False)
@@ -275,7 +317,7 @@ def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_f
         c_max[t + 1] = int(rb.max_count)
     tracker.close()
     header, rows = read_csv(path)
-    assert header == list(algo.FAMILIARITY_COLUMNS)
+    assert header == list(instruments.FAMILIARITY_COLUMNS)
     last = {}
     for step, index, transition, count, familiarity in rows:
         step, index, transition, count = int(step), int(index), int(transition), int(count)
@@ -351,19 +393,19 @@ def test_instrumented_run_writes_bias_and_familiarity(algo, instrumented):
 
     run = instrumented["measured"]
     header, rows = read_csv(run / "bias.csv")
-    assert header == list(algo.BIAS_COLUMNS)
+    assert header == list(bias_meters.BIAS_COLUMNS)
     assert [int(r[0]) for r in rows] == [100, 200]  # --bias-eval-frequency 100, 200 steps
     values = np.array(rows, dtype=float)
     assert np.isfinite(values).all()
     np.testing.assert_allclose(values[:, 3], values[:, 1] - values[:, 2], rtol=1e-9, atol=1e-9)  # bias = Q - return
     header, rows = read_csv(run / "familiarity.csv")
-    assert header == list(algo.FAMILIARITY_COLUMNS)
+    assert header == list(instruments.FAMILIARITY_COLUMNS)
     # slot 999 of the 1000-slot buffer is never filled in 200 steps; slot 150 from step 151 on
     assert sorted({(int(r[0]), int(r[1])) for r in rows}) == [(50, 0), (100, 0), (150, 0), (200, 0), (200, 150)]
     acc = EventAccumulator(str(run), size_guidance={"scalars": 0, "histograms": 0})
     acc.Reload()
     tags = acc.Tags()
-    assert {f"bias/{c}" for c in algo.BIAS_COLUMNS[1:]} <= set(tags["scalars"])
+    assert {f"bias/{c}" for c in bias_meters.BIAS_COLUMNS[1:]} <= set(tags["scalars"])
     assert {"aeq/familiarity_p10", "aeq/familiarity_p50", "aeq/familiarity_p90"} <= set(tags["scalars"])
     assert "aeq/familiarity_batch" in tags["histograms"]
     p10, p90 = (np.array([e.value for e in acc.Scalars(f"aeq/familiarity_p{p}")]) for p in (10, 90))

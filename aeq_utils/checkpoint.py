@@ -1,0 +1,223 @@
+"""Exact checkpoint and resume: a run killed at any step after its first checkpoint and resumed writes, on the
+CPU, the same files as the run never interrupted.
+
+A checkpoint holds every component's state_dict() (agent, replay buffer, envs, bias meter), the training loop's
+own variables and every global RNG; it is written atomically. The envs are rebuilt by replaying their current
+episode (`EpisodeRecorder`). SIGTERM stops the loop after a whole step, with a checkpoint when they are on.
+"""
+import csv
+import io
+import json
+import os
+import pickle
+import random
+import sys
+from dataclasses import asdict, fields, replace
+
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+
+from aeq_utils.errors import UsageError
+
+CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.json marks a finished run
+
+
+class Sigterm:
+    """Set by the SIGTERM handler main() installs; the training loop stops after the step it is in."""
+    received = False
+
+    @classmethod
+    def handle(cls, signum, frame):
+        cls.received = True
+
+
+def rng_state(generator: np.random.Generator):
+    return generator.bit_generator.state  # a dict of str and int: loads with torch.load(weights_only=True)
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Records what rebuilds the env's state exactly: the RNG state its last reset drew from, and the actions since.
+
+    A MuJoCo env inside an episode holds more than qpos/qvel (time, the solver's warmstart, TimeLimit's and
+    RecordEpisodeStatistics' counters); replaying the episode from the same reset rebuilds all of it, for any
+    env whose reset depends only on its RNG and whose steps are deterministic (Gymnasium's MuJoCo tasks).
+    """
+
+    def reset(self, *, seed=None, options=None):  # the scripts pass no options, so none are recorded
+        self._reset_seed = seed
+        self._reset_rng = None if seed is not None else rng_state(self.unwrapped.np_random)
+        self._actions, self._done = [], False
+        self._obs, info = self.env.reset(seed=seed, options=options)
+        return self._obs, info
+
+    def step(self, action):
+        self._actions.append(np.array(action, copy=True))
+        self._obs, reward, terminated, truncated, info = self.env.step(action)
+        self._done = terminated or truncated
+        return self._obs, reward, terminated, truncated, info
+
+    def state_dict(self):
+        if self._done:  # the next reset draws from the RNG as it is now: nothing to replay
+            replay = {"seed": None, "rng": rng_state(self.unwrapped.np_random), "actions": None, "obs": None}
+        else:
+            replay = {"seed": self._reset_seed, "rng": self._reset_rng,
+                      "actions": torch.as_tensor(np.array(self._actions)), "obs": torch.as_tensor(self._obs)}
+        return {**replay, "action_space_rng": rng_state(self.action_space.np_random)}
+
+    def load_state_dict(self, state):
+        if state["seed"] is None:
+            self.unwrapped.np_random.bit_generator.state = state["rng"]
+        if state["actions"] is None:
+            self._done = True
+        else:
+            self.reset(seed=state["seed"])
+            for action in state["actions"]:
+                self.step(action.numpy())
+            if not np.array_equal(self._obs, state["obs"].numpy()):
+                raise UsageError(f"{self.spec.id if self.spec else self.unwrapped} did not replay to its saved state: "
+                                 "resuming needs an env whose reset depends only on its RNG and whose steps are "
+                                 "deterministic")
+        self.action_space.np_random.bit_generator.state = state["action_space_rng"]
+
+
+def checkpoint_due(step, args, stopping):
+    k = args.checkpoint_frequency
+    return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
+
+
+def write_atomically(path, write):
+    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a crash
+    finally:
+        os.close(dir_fd)
+
+
+def write_json(path, obj):
+    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+
+
+def global_rng_state():
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"]["key"] = np_state["state"]["key"].tolist()  # plain ints, for torch.load(weights_only=True)
+    return {"python": random.getstate(), "numpy": np_state, "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_global_rng_state(state):
+    random.setstate(state["python"])
+    np_state = state["numpy"]
+    np.random.set_state({**np_state, "state": {**np_state["state"],
+                                               "key": np.array(np_state["state"]["key"], dtype=np.uint32)}})
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def training_state(script, global_step, args, components, loop):
+    """Everything the rest of the run depends on, as tensors and plain types: every component's state_dict()
+    (agent, buffer, envs), the training loop's own variables and every global RNG."""
+    return {"script": script, "global_step": global_step, "args": asdict(args),
+            "torch_threads": torch.get_num_threads(), "rng": global_rng_state(), "loop": loop,
+            **{name: obj.state_dict() for name, obj in components.items()}}
+
+
+def save_checkpoint(path, state):
+    write_atomically(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(run_dir, args, script):
+    """The run's checkpoint, refused if another script wrote it or it was made with other flags."""
+    path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.isfile(path):
+        raise UsageError(f"--resume {run_dir}: no {CHECKPOINT} there (the run had --checkpoint-frequency 0, "
+                         "or stopped before its first checkpoint)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as e:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("script") != script:
+        other = ckpt.get("script") if isinstance(ckpt, dict) else None
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {script}")
+    same = {f.name for f in fields(args)} - {"total_timesteps", "resume"}
+    changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
+    if changed:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was made with other values of {', '.join(changed)} "
+                         "than its args.json")
+    if ckpt["global_step"] > args.total_timesteps:
+        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} is at step {ckpt['global_step']}, beyond "
+                         f"--total-timesteps {args.total_timesteps}")
+    return ckpt
+
+
+def restore_training_state(ckpt, components, device):
+    """Loads `ckpt` into the components (the envs replay to where they were); returns (global step, loop variables)."""
+    for name, obj in components.items():
+        obj.load_state_dict(ckpt[name])
+    set_global_rng_state(ckpt["rng"])  # last: nothing after it may draw
+    if ckpt["torch_threads"] != torch.get_num_threads():
+        print(f"warning: the run used {ckpt['torch_threads']} torch threads and resumes with "
+              f"{torch.get_num_threads()}: on the CPU it will not match an uninterrupted run", file=sys.stderr)
+
+    def to_device(value):
+        if isinstance(value, dict):
+            return {k: to_device(v) for k, v in value.items()}
+        return value.to(device) if isinstance(value, torch.Tensor) else value
+
+    return ckpt["global_step"], to_device(ckpt["loop"])
+
+
+def resume_args(args, argv, script):
+    """The resumed run's Args: its args.json under the command line's flags, refused where they contradict it
+    (only --total-timesteps may change, and only grow; --run-name may be given if it names the folder)."""
+    args_class, run_dir = type(args), args.resume
+    path = os.path.join(run_dir, "args.json")
+    if not os.path.isfile(path):
+        raise UsageError(f"--resume {run_dir}: no args.json there (not a run folder)")
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("script") != script:
+        raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {script}")
+    try:
+        # JSON turns tuples (--track-indices) into lists
+        saved_args = args_class(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
+    except TypeError as e:
+        raise UsageError(f"--resume {run_dir}: its args.json does not fit {script}'s flags ({e})") from None
+    given = tyro.cli(args_class, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
+    for f in fields(args_class):
+        old, new = getattr(saved_args, f.name), getattr(given, f.name)
+        if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
+            continue
+        if f.name == "run_name" and new == os.path.basename(os.path.normpath(run_dir)):
+            given.run_name = old
+            continue
+        raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
+                         "keeps its flags, except --total-timesteps, which may grow")
+    return given
+
+
+def keep_rows_through(path, step):
+    """Rewrites the CSV at `path` (if any) without its rows after global step `step`, which a resume recomputes."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    text = io.StringIO()
+    # a row cut short by the kill has fewer fields than the header: drop it too
+    csv.writer(text).writerows([rows[0], *(r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step)])
+    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
+
+
+def remove_if_present(*paths):
+    for path in paths:
+        if os.path.exists(path):
+            os.remove(path)

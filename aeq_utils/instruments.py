@@ -1,0 +1,63 @@
+"""The paper's instruments in a real run (Sections 5.3-5.4), as one call of the training loop: the estimation
+bias every --bias-eval-frequency steps into bias.csv, and the tracked slots' familiarity every --track-frequency
+steps into familiarity.csv. Neither changes the run it measures.
+"""
+import torch
+
+from aeq_utils.bias import BIAS_SEED_OFFSET
+from aeq_utils.runs import CsvLog
+
+FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
+
+
+class FamiliarityTracker:
+    """Fig. 4 in a real run: the replay count and familiarity of chosen buffer slots, into familiarity.csv.
+
+    A row per filled tracked slot: `transition` is the add number of the transition now in it (index +
+    k * capacity), so a slot refilled after eviction shows a new value and its count restarts from 0.
+    `familiarity` is Eq. 10 as the buffer defines it now, (count - 1) / c_max, and 0 while count is 0: the first
+    draw gives F = 0 whatever c_max is (Fig. 4's curves start there), and `count` tells "never drawn" from
+    "drawn once". Reading it (rb.slots) changes nothing.
+    """
+
+    def __init__(self, indices, path):
+        self.indices = torch.tensor(sorted(set(indices)), dtype=torch.int64)
+        self.log = CsvLog(path, FAMILIARITY_COLUMNS)
+
+    def record(self, global_step, rb):
+        added, counts, c_max = rb.slots(self.indices)
+        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else 0.0]
+                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
+
+    def close(self):
+        self.log.close()
+
+
+class Instruments:
+    """The bias meter (of the script's setting, `meter_class`) and the familiarity tracker the flags ask for."""
+
+    def __init__(self, args, run_dir, meter_class):
+        self.args = args
+        self.meter = self.tracker = None
+        if args.bias_eval_frequency:
+            self.meter = meter_class(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
+                                     f"{run_dir}/bias.csv")
+        if args.track_indices:
+            self.tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
+        self.components = {} if self.meter is None else {"bias_meter": self.meter}  # what a checkpoint saves
+
+    def maybe_record(self, step, agent, rb, run):
+        """After `step` environment steps: whichever measurement is due."""
+        if self.meter is not None and step % self.args.bias_eval_frequency == 0:
+            run.check_finite(step - 1)  # a NaN policy would drive the simulators
+            self.meter.record(step, agent, rb, run.writer)
+        if self.tracker is not None and step % self.args.track_frequency == 0:
+            self.tracker.record(step, rb)
+
+    def scalars_at(self, step):
+        return {} if self.meter is None else self.meter.scalars_at(step)
+
+    def close(self):
+        for instrument in (self.meter, self.tracker):
+            if instrument is not None:
+                instrument.close()
