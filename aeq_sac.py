@@ -16,14 +16,14 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
 
 from aeq_utils.bias import FreshEpisodeBiasMeter
-from aeq_utils.checkpoint import EpisodeRecorder, resume_args
+from aeq_utils.checkpoint import EpisodeRecorder
+from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
 from aeq_utils.errors import UsageError
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp
-from aeq_utils.runs import Run, check_env, check_run_args, exit_codes
+from aeq_utils.runs import Run
 
 @dataclass
 class Args:
@@ -75,7 +75,8 @@ class Args:
     autotune: bool = True
     """automatic tuning of the entropy coefficient toward --target-entropy"""
     target_entropy: float | None = None
-    """the entropy alpha is tuned toward (default: REDQ's per-task value, or -dim(A) for other tasks)"""
+    """the entropy alpha is tuned toward, of the action as the env takes it (default: REDQ's per-task value, or
+    -dim(A), shifted by the log of the action scale: see default_target_entropy)"""
     num_q: int = 10
     """the number of critics N in the ensemble"""
     q_target: Literal["aeq", "nf", "rf", "min", "mean", "redq"] = "aeq"
@@ -96,6 +97,9 @@ class Args:
     """measure the critics' estimation bias every this many steps into bias.csv (0: never)"""
     bias_eval_states: int = 1000
     """the number of states (the first 350 of each fresh episode) whose Monte-Carlo return the measurement takes"""
+    bias_alpha: float | None = None
+    """the alpha of the measured soft returns (default: the current alpha; REDQ's and the authors' code use 0.2,
+    the initial value, also while alpha is tuned: --bias-alpha 0.2 draws Fig. 7 their way)"""
     track_indices: tuple[int, ...] = ()
     """replay-buffer slots whose count and familiarity go into familiarity.csv (Fig. 4: 0 100000 ... 400000)"""
     track_frequency: int = 1000
@@ -128,6 +132,8 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--alpha {args.alpha} is tuned away by autotuning: add --no-autotune to fix alpha")
     if not args.autotune and args.target_entropy is not None:
         raise UsageError("--target-entropy only matters with autotuning: drop --no-autotune or --target-entropy")
+    if args.bias_alpha is not None and args.bias_alpha < 0:
+        raise UsageError(f"--bias-alpha must not be negative, got {args.bias_alpha}")
     check_env(args, "AEQ-SAC")
 
 
@@ -193,10 +199,18 @@ def tanh_gaussian_log_prob(u, mean, log_std, action_scale):
     return (gaussian - log_det).sum(dim=-1)
 
 
-def default_target_entropy(env_id, act_dim):
-    """REDQ's target entropy for the task (by name, any version), else -dim(A)."""
+def default_target_entropy(env_id, action_low, action_high):
+    """REDQ's target entropy for the task (by name, any version), else -dim(A), in this script's action space.
+
+    REDQ's targets are entropies of the action in [-1, 1], while log pi here is the density of the scaled action
+    the env takes (tanh_gaussian_log_prob includes log scale), so the same target is REDQ's value plus
+    sum(log scale): unchanged for actions in [-1, 1]; for Humanoid's [-0.4, 0.4]^17, -2 + 17 log 0.4 = -17.6.
+    (REDQ's -2 unshifted lies above the largest entropy a policy can have there, 17 log 0.8 = -3.8, so alpha
+    would grow for the whole run.)
+    """
     name = env_id.split(":")[-1].split("-")[0]
-    return TARGET_ENTROPY.get(name, -float(act_dim))
+    scale = (np.asarray(action_high, dtype=np.float64) - np.asarray(action_low, dtype=np.float64)) / 2.0
+    return TARGET_ENTROPY.get(name, -float(scale.size)) + float(np.log(scale).sum())
 
 
 
@@ -363,7 +377,7 @@ class AEQSAC:
         self.alpha_optimizer = (torch.optim.Adam([self.log_alpha], lr=args.learning_rate, fused=True)
                                 if args.autotune else None)
         self.target_entropy = (args.target_entropy if args.target_entropy is not None
-                               else default_target_entropy(args.env_id, act_dim))
+                               else default_target_entropy(args.env_id, action_low, action_high))
 
     @property
     def alpha(self):
@@ -485,7 +499,8 @@ def train(args: Args):
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQSAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-    instruments = Instruments(args, run.dir, FreshEpisodeBiasMeter)  # bias.csv and familiarity.csv, if asked for
+    # bias.csv and familiarity.csv, if asked for
+    instruments = Instruments(args, run.dir, FreshEpisodeBiasMeter, alpha=args.bias_alpha)
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
     # what a checkpoint saves; resuming restores them and returns the observation the run stopped at
@@ -523,8 +538,8 @@ def train(args: Args):
 
 
 def main():
-    with exit_codes():  # bad input and divergence: one line and exit 1; SIGTERM: 75 after a checkpoint, else 143
-        args = tyro.cli(Args)
+    with exit_codes():  # one line and an exit code for each way a run ends early (aeq_utils/errors.py)
+        args = parse_flags(Args)  # tyro.cli(Args), its errors in one line
         if args.resume is not None:
             args = resume_args(args, sys.argv[1:], SCRIPT)  # the run's own flags, from its args.json
         check_args(args)

@@ -15,14 +15,14 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
 
 from aeq_utils.bias import RestoredStateBiasMeter
-from aeq_utils.checkpoint import EpisodeRecorder, resume_args
+from aeq_utils.checkpoint import EpisodeRecorder
+from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
 from aeq_utils.errors import UsageError
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp
-from aeq_utils.runs import Run, check_env, check_run_args, exit_codes
+from aeq_utils.runs import Run
 from aeq_utils.sim_state import get_sim_state, sim_state_size
 
 @dataclass
@@ -473,8 +473,8 @@ def train(args: Args):
 
 
 def main():
-    with exit_codes():  # bad input and divergence: one line and exit 1; SIGTERM: 75 after a checkpoint, else 143
-        args = tyro.cli(Args)
+    with exit_codes():  # one line and an exit code for each way a run ends early (aeq_utils/errors.py)
+        args = parse_flags(Args)  # tyro.cli(Args), its errors in one line
         if args.resume is not None:
             args = resume_args(args, sys.argv[1:], SCRIPT)  # the run's own flags, from its args.json
         check_args(args)

@@ -171,14 +171,14 @@ class FreshEpisodeBiasMeter(_BiasMeter):
     """REDQ's setting, which the SAC experiments use. Fresh episodes of the current stochastic policy
     (agent.actor.get_action(obs, noise)) run in the meter's own envs until termination or 1000 steps; their first
     350 states, in episode order, until there are M, each with the discounted return-to-go with the entropy bonus
-    (soft_returns_to_go, with the agent's current alpha), are the measured states. bias = the ensemble mean
-    Q(s, a) of the action taken - that return. (REDQ keeps every state of the episode that passes M; this keeps
-    exactly M.)
+    (soft_returns_to_go, with the agent's current alpha, or a fixed `alpha` as REDQ's code) are the measured
+    states. bias = the ensemble mean Q(s, a) of the action taken - that return. (REDQ keeps every state of the
+    episode that passes M; this keeps exactly M.)
     """
 
-    def __init__(self, env_id, num_states, gamma, seed, path):
+    def __init__(self, env_id, num_states, gamma, seed, path, alpha=None):
         super().__init__(num_states, gamma, seed, path)
-        self.env_id = env_id  # the envs are made as needed (at most M), then reused
+        self.env_id, self.alpha = env_id, alpha  # the envs are made as needed (at most M), then reused
 
     def _envs(self, n):
         while len(self.envs) < n:
@@ -188,7 +188,8 @@ class FreshEpisodeBiasMeter(_BiasMeter):
     @torch.no_grad()
     def measure(self, agent, rb=None):
         """Returns each measured state's ensemble mean Q(s, a) and its soft Monte-Carlo return (numpy [M])."""
-        actor, alpha = agent.actor, float(agent.alpha)
+        actor = agent.actor
+        alpha = float(agent.alpha) if self.alpha is None else self.alpha
         device = actor.action_scale.device
         obs, actions, returns = [], [], []
         per_episode = BIAS_STATES_PER_EPISODE  # the states an episode gives, as the last round's episodes did

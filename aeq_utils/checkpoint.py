@@ -5,23 +5,28 @@ A checkpoint holds every component's state_dict() (agent, replay buffer, envs, b
 own variables and every global RNG; it is written atomically. The envs are rebuilt by replaying their current
 episode (`EpisodeRecorder`). SIGTERM stops the loop after a whole step, with a checkpoint when they are on.
 """
+import contextlib
 import csv
+import errno
 import io
 import json
 import os
 import pickle
 import random
+import shutil
 import sys
-from dataclasses import asdict, fields, replace
+from dataclasses import asdict, fields
 
 import gymnasium as gym
 import numpy as np
 import torch
-import tyro
 
-from aeq_utils.errors import UsageError
+from aeq_utils.errors import DiskFull, UsageError
 
 CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.json marks a finished run
+# the flags a resumed run may change, since they do not change what it learns (--total-timesteps only grows)
+FREE_ON_RESUME = ("total_timesteps", "checkpoint_frequency", "save_model", "track", "wandb_project_name",
+                  "wandb_entity")
 
 
 class Sigterm:
@@ -87,13 +92,23 @@ def checkpoint_due(step, args, stopping):
     return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
 
 
-def write_atomically(path, write):
-    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole."""
+def write_atomically(path, write, size=0):
+    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole.
+    If the disk fills up, the temporary file is removed and DiskFull says how much `size` (bytes) needs."""
     tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+    except Exception as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        # torch.save reports a full disk as a RuntimeError ("unexpected pos"), not as ENOSPC
+        if (isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)) or free < size:
+            raise DiskFull(path, size, free) from None
+        raise
     os.replace(tmp, path)
     dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
     try:
@@ -103,7 +118,19 @@ def write_atomically(path, write):
 
 
 def write_json(path, obj):
-    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+    text = json.dumps(obj, indent=1).encode()
+    write_atomically(path, lambda f: f.write(text), len(text))
+
+
+def tensor_bytes(obj):
+    """The bytes of the tensors in a nested state: about what torch.save writes."""
+    if isinstance(obj, torch.Tensor):
+        return obj.nelement() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(tensor_bytes(v) for v in obj)
+    return 0
 
 
 def global_rng_state():
@@ -132,7 +159,7 @@ def training_state(script, global_step, args, components, loop):
 
 
 def save_checkpoint(path, state):
-    write_atomically(path, lambda f: torch.save(state, f))
+    write_atomically(path, lambda f: torch.save(state, f), tensor_bytes(state))
 
 
 def load_checkpoint(run_dir, args, script):
@@ -148,7 +175,7 @@ def load_checkpoint(run_dir, args, script):
     if not isinstance(ckpt, dict) or ckpt.get("script") != script:
         other = ckpt.get("script") if isinstance(ckpt, dict) else None
         raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {script}")
-    same = {f.name for f in fields(args)} - {"total_timesteps", "resume"}
+    same = {f.name for f in fields(args)} - {"resume", *FREE_ON_RESUME}
     changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
     if changed:
         raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was made with other values of {', '.join(changed)} "
@@ -176,35 +203,6 @@ def restore_training_state(ckpt, components, device):
     return ckpt["global_step"], to_device(ckpt["loop"])
 
 
-def resume_args(args, argv, script):
-    """The resumed run's Args: its args.json under the command line's flags, refused where they contradict it
-    (only --total-timesteps may change, and only grow; --run-name may be given if it names the folder)."""
-    args_class, run_dir = type(args), args.resume
-    path = os.path.join(run_dir, "args.json")
-    if not os.path.isfile(path):
-        raise UsageError(f"--resume {run_dir}: no args.json there (not a run folder)")
-    with open(path) as f:
-        saved = json.load(f)
-    if saved.get("script") != script:
-        raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {script}")
-    try:
-        # JSON turns tuples (--track-indices) into lists
-        saved_args = args_class(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
-    except TypeError as e:
-        raise UsageError(f"--resume {run_dir}: its args.json does not fit {script}'s flags ({e})") from None
-    given = tyro.cli(args_class, default=replace(saved_args, resume=run_dir), args=argv)  # absent flags keep saved values
-    for f in fields(args_class):
-        old, new = getattr(saved_args, f.name), getattr(given, f.name)
-        if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
-            continue
-        if f.name == "run_name" and new == os.path.basename(os.path.normpath(run_dir)):
-            given.run_name = old
-            continue
-        raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
-                         "keeps its flags, except --total-timesteps, which may grow")
-    return given
-
-
 def keep_rows_through(path, step):
     """Rewrites the CSV at `path` (if any) without its rows after global step `step`, which a resume recomputes."""
     if not os.path.exists(path):
@@ -214,7 +212,8 @@ def keep_rows_through(path, step):
     text = io.StringIO()
     # a row cut short by the kill has fewer fields than the header: drop it too
     csv.writer(text).writerows([rows[0], *(r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step)])
-    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
+    data = text.getvalue().encode()
+    write_atomically(path, lambda f: f.write(data), len(data))
 
 
 def remove_if_present(*paths):

@@ -1,5 +1,9 @@
-"""The scripts' exceptions and exit codes (scripts/sweep.py reads the codes)."""
+"""The scripts' exceptions and exit codes (scripts/sweep.py reads the codes to tell what became of a run)."""
+EXIT_ERROR = 1  # bad input, one line on stderr before training starts (a flag tyro cannot parse: 2), or a crash
+EXIT_DIVERGED = 65  # EX_DATAERR: a loss went NaN or inf; the logs up to it are kept (rerunning repeats it)
+EXIT_DISK_FULL = 74  # EX_IOERR: no space left for a file of the run; what was written before is kept
 EXIT_REQUEUE = 75  # EX_TEMPFAIL: stopped by SIGTERM after writing a checkpoint; --resume continues the run
+EXIT_INTERRUPTED = 130  # 128 + SIGINT: Ctrl-C
 EXIT_SIGTERM = 143  # 128 + SIGTERM: stopped by SIGTERM without a checkpoint (--checkpoint-frequency 0)
 
 
@@ -9,6 +13,15 @@ class UsageError(Exception):
 
 class TrainingDiverged(Exception):
     pass
+
+
+class DiskFull(Exception):
+    """No space left to write one of the run's files; the partial file is removed, the previous one kept."""
+
+    def __init__(self, path, needed, free):
+        super().__init__(f"no space left on the disk of {path} ({free / 1e6:.1f} MB free, it needs about "
+                         f"{needed / 1e6:.1f} MB): free some space, then continue the run with --resume (the "
+                         "previous checkpoint and the logs written so far are kept)")
 
 
 class Preempted(Exception):

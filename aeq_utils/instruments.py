@@ -36,12 +36,12 @@ class FamiliarityTracker:
 class Instruments:
     """The bias meter (of the script's setting, `meter_class`) and the familiarity tracker the flags ask for."""
 
-    def __init__(self, args, run_dir, meter_class):
+    def __init__(self, args, run_dir, meter_class, **meter_options):
         self.args = args
         self.meter = self.tracker = None
         if args.bias_eval_frequency:
             self.meter = meter_class(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
-                                     f"{run_dir}/bias.csv")
+                                     f"{run_dir}/bias.csv", **meter_options)
         if args.track_indices:
             self.tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
         self.components = {} if self.meter is None else {"bias_meter": self.meter}  # what a checkpoint saves

@@ -4,15 +4,13 @@ The scripts' train() makes a `Run`, hands it the components a checkpoint saves (
 per piece of the loop: `log_episode`, `record` (a step's update statistics), `log_training`, `evaluation_due` /
 `log_evaluation`, `maybe_checkpoint`, and `finish`.
 """
-import contextlib
 import csv
+import datetime
 import io
-import math
 import os
-import signal
 import sys
 import time
-from dataclasses import asdict, fields, replace
+from dataclasses import asdict, replace
 
 import gymnasium as gym
 import numpy as np
@@ -22,97 +20,13 @@ from tqdm import tqdm
 
 
 from aeq_utils.checkpoint import (CHECKPOINT, FINAL, Sigterm, checkpoint_due, keep_rows_through, load_checkpoint,
-                                  remove_if_present, restore_training_state, save_checkpoint, training_state,
-                                  write_atomically, write_json)
+                                  remove_if_present, restore_training_state, save_checkpoint, tensor_bytes,
+                                  training_state, write_atomically, write_json)
 from aeq_utils.errors import Preempted, TrainingDiverged, UsageError
-from aeq_utils.sim_state import has_sim_state
 
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
-MAX_SEED = 2**32 - 1 - 100
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
-
-
-def flag(name):
-    return f"--{name.replace('_', '-')}"
-
-
-def check_run_args(args, positive, non_negative):
-    """The checks of the flags both scripts share (UsageError names the first bad one)."""
-    for f in fields(args):
-        value = getattr(args, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise UsageError(f"{flag(f.name)} must be finite, got {value}")
-    for name in positive:
-        if getattr(args, name) <= 0:
-            raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    for name in non_negative:
-        if getattr(args, name) < 0:
-            raise UsageError(f"{flag(name)} must not be negative, got {getattr(args, name)}")
-    if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
-        raise UsageError(f"--seed must lie in [0, {MAX_SEED}], got {args.seed}")
-    if args.run_name is not None and (not args.run_name or os.sep in args.run_name or args.run_name in (".", "..")):
-        raise UsageError(f"--run-name {args.run_name!r} must be a plain folder name (no {os.sep!r})")
-    if not 0 < args.gamma <= 1:
-        raise UsageError(f"--gamma must lie in (0, 1], got {args.gamma}")
-    if args.tau > 1:
-        raise UsageError(f"--tau must lie in (0, 1], got {args.tau}")
-    if args.batch_size > args.buffer_size:
-        raise UsageError(f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}")
-    if args.learning_starts >= args.total_timesteps:
-        raise UsageError(f"--learning-starts {args.learning_starts} is not before the last step "
-                         f"(--total-timesteps {args.total_timesteps}): nothing would be learned")
-    for name, what in (("eval_frequency", "the run would never be evaluated"),
-                       ("bias_eval_frequency", "the bias would never be measured")):
-        if getattr(args, name) > args.total_timesteps:
-            raise UsageError(f"{flag(name)} {getattr(args, name)} exceeds --total-timesteps "
-                             f"{args.total_timesteps}: {what}")
-    for index in args.track_indices:
-        if not 0 <= index < args.buffer_size:
-            raise UsageError(f"--track-indices {index} is not a slot of the buffer (0 .. --buffer-size - 1 = "
-                             f"{args.buffer_size - 1})")
-    if args.capture_video and args.checkpoint_frequency > 0:  # a resumed RecordVideo would restart its episode count
-        raise UsageError("--capture-video cannot be checkpointed: drop it or --checkpoint-frequency")
-    if args.track:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise UsageError("--track needs wandb: pip install wandb") from None
-
-
-def check_env(args, algorithm):
-    """Refuses an env id that does not make, or whose spaces the scripts cannot use."""
-    try:
-        env = gym.make(args.env_id)
-    except (gym.error.Error, ImportError) as e:  # ImportError: an id "module:Env" naming a missing module
-        raise UsageError(f"--env-id {args.env_id}: {e}") from None
-    try:
-        if not isinstance(env.action_space, gym.spaces.Box):
-            raise UsageError(f"--env-id {args.env_id} has {type(env.action_space).__name__} actions; {algorithm} "
-                             "needs continuous (Box) actions")
-        if not isinstance(env.observation_space, gym.spaces.Box):
-            raise UsageError(f"--env-id {args.env_id} has {type(env.observation_space).__name__} observations; "
-                             f"{algorithm} needs flat (Box) observations")
-        if args.bias_eval_frequency and not has_sim_state(env):
-            raise UsageError(f"--bias-eval-frequency needs a MuJoCo env (it restores simulator states); --env-id "
-                             f"{args.env_id} has none")
-    finally:
-        env.close()
-
-
-@contextlib.contextmanager
-def exit_codes():
-    """main()'s endings: bad input and divergence give one line and exit 1, SIGTERM exits 75 after a checkpoint
-    (143 without one), Ctrl-C keeps what was written. Installs the SIGTERM handler the loop reads."""
-    signal.signal(signal.SIGTERM, Sigterm.handle)
-    try:
-        yield
-    except (UsageError, TrainingDiverged) as e:
-        sys.exit(f"error: {e}")
-    except Preempted as e:
-        print(e, file=sys.stderr)
-        sys.exit(e.exit_code)
-    except KeyboardInterrupt:
-        sys.exit("interrupted: the logs and evaluations.csv written so far are kept")
+STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
 
 
 class CsvLog:
@@ -146,7 +60,8 @@ def open_evaluations(run_dir, rows):
     checkpoint)."""
     path, text = f"{run_dir}/evaluations.csv", io.StringIO()
     csv.writer(text).writerows([["global_step", "return_mean", "return_std", "length_mean"], *rows])
-    write_atomically(path, lambda f: f.write(text.getvalue().encode()))
+    data = text.getvalue().encode()
+    write_atomically(path, lambda f: f.write(data), len(data))
     eval_file = open(path, "a", newline="")
     return eval_file, csv.writer(eval_file)
 
@@ -161,21 +76,39 @@ def resume_tensorboard(run_dir, step, scalars):
     return writer
 
 
+def make_run_folder(args):
+    """runs/{run_name}, made atomically so that no two runs ever share it: a taken --run-name is an error, a taken
+    default name ({env_id}__{exp_name}__{seed}__{unix time}, two runs started in one second) gets a suffix -2, -3..."""
+    base = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    os.makedirs("runs", exist_ok=True)
+    name, n = base, 1
+    while True:
+        try:
+            os.mkdir(f"runs/{name}")  # atomic: of two runs making one folder, exactly one succeeds
+            return name, f"runs/{name}"
+        except FileExistsError:  # never write into another run's logs
+            if args.run_name:
+                raise UsageError(f"runs/{name} already exists: choose another --run-name") from None
+            n += 1
+            name = f"{base}-{n}"
+
+
+def status_line(step, total, steps_per_s, last_eval):
+    """What a run without a terminal prints, e.g. "[status] step 12000/50000 (24%)  38.2 steps/s  ETA 0:16:35
+    last eval 1234.5 at step 10000" (scripts/sweep.py reads it)."""
+    eta = datetime.timedelta(seconds=round((total - step) / steps_per_s)) if steps_per_s > 0 else "-"
+    evaluation = f"{last_eval[1]:.1f} at step {last_eval[0]}" if last_eval else "-"
+    return (f"[status] step {step}/{total} ({100 * step // total}%)  {steps_per_s:.1f} steps/s  ETA {eta}  "
+            f"last eval {evaluation}")
+
+
 class Run:
     """runs/{run_name}: made here (never shared with another run), or the --resume folder with its checkpoint."""
 
     def __init__(self, args, script):
         self.args, self.script, self.ckpt = args, script, None
         if args.resume is None:
-            self.name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-            self.dir = f"runs/{self.name}"
-            os.makedirs("runs", exist_ok=True)
-            try:
-                os.mkdir(self.dir)  # atomic: of two runs given one name, one gets this error
-            except FileExistsError:  # never write into another run's logs
-                raise UsageError(f"{self.dir} already exists: choose another --run-name" if args.run_name else
-                                 f"{self.dir} already exists: a run with this env, name and seed started this "
-                                 "second") from None
+            self.name, self.dir = make_run_folder(args)
         else:
             self.dir, self.name = args.resume, os.path.basename(os.path.normpath(args.resume))
             self.ckpt = load_checkpoint(self.dir, args, script)
@@ -213,11 +146,23 @@ class Run:
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,
                              total=args.total_timesteps, disable=not sys.stdout.isatty(), mininterval=1.0)
+        self.process_start = self.last_status = time.monotonic()
         return obs
 
     def steps(self):
-        """The global steps still to run."""
-        return self.progress
+        """The global steps still to run. Without a terminal (a sweep's log, Slurm's output) the progress bar is
+        off: a status line every STATUS_EVERY_S seconds instead."""
+        for global_step in self.progress:
+            yield global_step
+            if self.progress.disable and time.monotonic() - self.last_status >= STATUS_EVERY_S:
+                self.print_status(global_step + 1)
+
+    def print_status(self, step):
+        now = time.monotonic()
+        rate = (step - self.start_step) / max(now - self.process_start, 1e-9)
+        print(status_line(step, self.args.total_timesteps, rate, self.eval_rows[-1] if self.eval_rows else None),
+              flush=True)
+        self.last_status = now
 
     def log_episode(self, global_step, episode):
         """RecordEpisodeStatistics' info of an episode that ended at this step (None if none did)."""
@@ -263,6 +208,8 @@ class Run:
         self.eval_csv.writerow(self.eval_rows[-1])
         self.eval_file.flush()
         self.writer.add_scalar("eval/return_mean", returns.mean(), step)
+        if self.progress.disable:
+            self.print_status(step)
 
     def maybe_checkpoint(self, step, obs):
         """Writes the checkpoint when one is due after `step` steps; after a SIGTERM, also stops the run."""
@@ -286,8 +233,8 @@ class Run:
         print(f"final score (mean of the last {min(10, len(self.eval_rows))} evaluations): {final_score:.2f}")
         if args.save_model:
             model_path = f"{self.dir}/{args.exp_name}.cleanrl_model"
-            torch.save({"args": asdict(args), **model}, model_path + ".tmp")
-            os.replace(model_path + ".tmp", model_path)  # never leave a half-written checkpoint
+            saved = {"args": asdict(args), **model}
+            write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
             print(f"model saved to {model_path}")
         write_json(f"{self.dir}/{FINAL}", {"final_score": final_score, "global_step": args.total_timesteps,
                                            "wall_time_s": time.time() - self.start_time})

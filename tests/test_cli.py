@@ -32,9 +32,11 @@ def scalars(run_dir):
 
 
 def assert_clean_failure(proc, needle):
+    """The README's promise for bad input: one line on stderr, "error: ..." naming the problem, a non-zero exit."""
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0, out
-    assert needle in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
     assert "Traceback" not in out, out
 
 
@@ -207,6 +209,7 @@ def test_diverging_training_stops_cleanly(script_name, tiny_args, run_script, fi
     # Adam with lr 1e30 moves every weight by ~1e30 on the first update: the next losses overflow to inf/NaN
     proc = run_script(script_name, tiny_args + ["--learning-rate", "1e30"], tmp_path)
     assert_clean_failure(proc, "diverged")
+    assert proc.returncode == 65
     run_dir = find_run_dir(tmp_path)
     header, rows = read_csv(run_dir / "evaluations.csv")
     assert header[:3] == ["global_step", "return_mean", "return_std"]
@@ -241,7 +244,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_logs(script_name, tiny_args, popen_scrip
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode != 0
+    assert proc.returncode == 130  # 128 + SIGINT
     assert "interrupted" in stderr, stderr
     assert "Traceback" not in stdout + stderr, stderr
     run_dir = find_run_dir(tmp_path)

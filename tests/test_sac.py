@@ -7,6 +7,7 @@ import copy
 import math
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -96,13 +97,30 @@ def test_get_action_is_in_bounds_and_forward_is_the_squashed_mean():
 
 # ------------------------------------------------------------------------------------ target entropy, alpha
 
-@pytest.mark.parametrize("env_id,act_dim,expected", [
-    ("Hopper-v5", 3, -1.0), ("HalfCheetah-v5", 6, -3.0), ("Walker2d-v5", 6, -3.0), ("Ant-v5", 8, -4.0),
-    ("Humanoid-v5", 17, -2.0), ("Hopper-v2", 3, -1.0), ("Swimmer-v5", 2, -2.0), ("Pendulum-v1", 1, -1.0),
-    ("HumanoidStandup-v5", 17, -17.0),
+UNIT, HUMANOID = (-np.ones(3), np.ones(3)), (np.full(17, -0.4), np.full(17, 0.4))
+
+
+@pytest.mark.parametrize("env_id,bounds,expected", [
+    ("Hopper-v5", UNIT, -1.0), ("HalfCheetah-v5", (-np.ones(6), np.ones(6)), -3.0),
+    ("Walker2d-v5", (-np.ones(6), np.ones(6)), -3.0), ("Ant-v5", (-np.ones(8), np.ones(8)), -4.0),
+    ("Hopper-v2", UNIT, -1.0), ("Swimmer-v5", (-np.ones(2), np.ones(2)), -2.0),
+    # REDQ's values live in [-1, 1]^d: narrower or wider actions shift them by sum(log scale)
+    ("Humanoid-v5", HUMANOID, -2.0 + 17 * math.log(0.4)), ("Pendulum-v1", (-2 * np.ones(1), 2 * np.ones(1)),
+                                                          -1.0 + math.log(2.0)),
+    ("HumanoidStandup-v5", HUMANOID, -17.0 + 17 * math.log(0.4)),
 ])
-def test_target_entropy_table(env_id, act_dim, expected):
-    assert aeq_sac.default_target_entropy(env_id, act_dim) == expected
+def test_target_entropy_table(env_id, bounds, expected):
+    assert aeq_sac.default_target_entropy(env_id, *bounds) == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize("env_id", ["Humanoid-v5", "HumanoidStandup-v5", "Pendulum-v1", "Hopper-v5", "Ant-v5"])
+def test_default_target_entropy_is_reachable(env_id):
+    # the entropy of any policy on the action box is at most that of the uniform one, sum(log(high - low)):
+    # a target above it would make alpha rise at every update for the whole run (REDQ's -2 on Humanoid's
+    # [-0.4, 0.4]^17, whose uniform entropy is 17 log 0.8 = -3.8)
+    space = gym.make(env_id).action_space
+    largest = float(np.log(space.high.astype(np.float64) - space.low).sum())
+    assert aeq_sac.default_target_entropy(env_id, space.low, space.high) < largest
 
 
 def test_target_entropy_flag_overrides_the_table():

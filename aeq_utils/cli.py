@@ -1,0 +1,172 @@
+"""The command line: flags in (tyro, with its errors in one line), the shared flag checks, a resumed run's flags,
+and main()'s exit codes out (aeq_utils.errors lists them)."""
+import contextlib
+import errno
+import io
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+from dataclasses import fields, replace
+
+import gymnasium as gym
+import tyro
+
+from aeq_utils.checkpoint import FREE_ON_RESUME, Sigterm
+from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED, DiskFull, Preempted,
+                              TrainingDiverged, UsageError)
+from aeq_utils.sim_state import has_sim_state
+
+MAX_SEED = 2**32 - 1 - 100
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def parse_flags(args_class, argv=None, default=None):
+    """tyro.cli(args_class); a flag it cannot parse exits 2 with tyro's message as one line, not a box."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(args_class, args=argv, default=default)
+    except SystemExit as e:
+        if not e.code:  # --help
+            raise
+        lines = [line.strip(" \u2502\u256d\u256e\u2570\u256f\u2500") for line in captured.getvalue().splitlines()]
+        message = []
+        for line in lines[1:]:  # the first is the box's title
+            if not line:  # the rule before "For full helptext"
+                break
+            message.append(line)
+        print(f"error: {' '.join(message) or captured.getvalue().strip()}", file=sys.stderr)
+        sys.exit(e.code)
+
+
+def flag(name):
+    return f"--{name.replace('_', '-')}"
+
+
+def check_run_args(args, positive, non_negative):
+    """The checks of the flags both scripts share (UsageError names the first bad one)."""
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"{flag(f.name)} must be finite, got {value}")
+    for name in positive:
+        if getattr(args, name) <= 0:
+            raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+    for name in non_negative:
+        if getattr(args, name) < 0:
+            raise UsageError(f"{flag(name)} must not be negative, got {getattr(args, name)}")
+    if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
+        raise UsageError(f"--seed must lie in [0, {MAX_SEED}], got {args.seed}")
+    if args.run_name is not None and (not args.run_name or os.sep in args.run_name or args.run_name in (".", "..")):
+        raise UsageError(f"--run-name {args.run_name!r} must be a plain folder name (no {os.sep!r})")
+    if not 0 < args.gamma <= 1:
+        raise UsageError(f"--gamma must lie in (0, 1], got {args.gamma}")
+    if args.tau > 1:
+        raise UsageError(f"--tau must lie in (0, 1], got {args.tau}")
+    if args.batch_size > args.buffer_size:
+        raise UsageError(f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}")
+    if args.learning_starts >= args.total_timesteps:
+        raise UsageError(f"--learning-starts {args.learning_starts} is not before the last step "
+                         f"(--total-timesteps {args.total_timesteps}): nothing would be learned")
+    for name, what in (("eval_frequency", "the run would never be evaluated"),
+                       ("bias_eval_frequency", "the bias would never be measured")):
+        if getattr(args, name) > args.total_timesteps:
+            raise UsageError(f"{flag(name)} {getattr(args, name)} exceeds --total-timesteps "
+                             f"{args.total_timesteps}: {what}")
+    for index in args.track_indices:
+        if not 0 <= index < args.buffer_size:
+            raise UsageError(f"--track-indices {index} is not a slot of the buffer (0 .. --buffer-size - 1 = "
+                             f"{args.buffer_size - 1})")
+    if args.capture_video and args.checkpoint_frequency > 0:  # a resumed RecordVideo would restart its episode count
+        raise UsageError("--capture-video cannot be checkpointed: drop it or --checkpoint-frequency")
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise UsageError("--track needs wandb: pip install wandb") from None
+
+
+def check_env(args, algorithm):
+    """Refuses an env id that does not make, or whose spaces the scripts cannot use."""
+    try:
+        env = gym.make(args.env_id)
+    except (gym.error.Error, ImportError) as e:  # ImportError: an id "module:Env" naming a missing module
+        raise UsageError(f"--env-id {args.env_id}: {e}") from None
+    try:
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise UsageError(f"--env-id {args.env_id} has {type(env.action_space).__name__} actions; {algorithm} "
+                             "needs continuous (Box) actions")
+        if not isinstance(env.observation_space, gym.spaces.Box):
+            raise UsageError(f"--env-id {args.env_id} has {type(env.observation_space).__name__} observations; "
+                             f"{algorithm} needs flat (Box) observations")
+        if args.bias_eval_frequency and not has_sim_state(env):
+            raise UsageError(f"--bias-eval-frequency needs a MuJoCo env (it restores simulator states); --env-id "
+                             f"{args.env_id} has none")
+    finally:
+        env.close()
+
+
+def resume_args(args, argv, script):
+    """The resumed run's Args: its args.json under the command line's flags, refused where they contradict it
+    (--total-timesteps may only grow, the other FREE_ON_RESUME flags may change; --run-name may be given if it
+    names the folder)."""
+    args_class, run_dir = type(args), args.resume
+    path = os.path.join(run_dir, "args.json")
+    if not os.path.isfile(path):
+        raise UsageError(f"--resume {run_dir}: no args.json there (not a run folder)")
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("script") != script:
+        raise UsageError(f"--resume {run_dir}: the run was made by {saved.get('script')}, not {script}")
+    try:
+        # JSON turns tuples (--track-indices) into lists
+        saved_args = args_class(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["args"].items()})
+    except TypeError as e:
+        raise UsageError(f"--resume {run_dir}: its args.json does not fit {script}'s flags ({e})") from None
+    given = parse_flags(args_class, argv, default=replace(saved_args, resume=run_dir))  # absent flags keep saved values
+    for f in fields(args_class):
+        old, new = getattr(saved_args, f.name), getattr(given, f.name)
+        if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
+            continue
+        if f.name in FREE_ON_RESUME and f.name != "total_timesteps":  # they do not change what the run learns
+            continue
+        if f.name == "run_name" and new == os.path.basename(os.path.normpath(run_dir)):
+            given.run_name = old
+            continue
+        raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
+                         "keeps its flags, except --total-timesteps, which may grow, and the flags that do not change the learning "
+                         f"({', '.join(flag(name) for name in FREE_ON_RESUME[1:])})")
+    return given
+
+
+@contextlib.contextmanager
+def exit_codes():
+    """main()'s endings, one line each: bad input 1, divergence 65, a full disk 74, SIGTERM 75 after a checkpoint
+    (143 without one), Ctrl-C 130; the files written so far are kept. Installs the SIGTERM handler the loop reads."""
+    signal.signal(signal.SIGTERM, Sigterm.handle)
+    try:
+        yield
+    except UsageError as e:
+        sys.exit(f"error: {e}")
+    except TrainingDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(EXIT_DIVERGED)
+    except DiskFull as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(EXIT_DISK_FULL)
+    except OSError as e:
+        if e.errno not in NO_SPACE:
+            raise
+        where = os.path.dirname(os.path.abspath(e.filename)) if e.filename else os.getcwd()
+        print(f"error: no space left on the disk of {where} ({shutil.disk_usage(where).free / 1e6:.1f} MB free): "
+              "free some space; the files written so far are kept", file=sys.stderr)
+        sys.exit(EXIT_DISK_FULL)
+    except Preempted as e:
+        print(e, file=sys.stderr)
+        sys.exit(e.exit_code)
+    except KeyboardInterrupt:
+        print("interrupted: the logs and evaluations.csv written so far are kept", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
