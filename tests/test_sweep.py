@@ -1,6 +1,6 @@
 """scripts/sweep.py: the paper's grids expand to the right runs, a rerun skips / resumes / reruns by each run's folder,
 a failed run stops no other, Ctrl-C leaves checkpoints, and the Slurm path writes the job array it should and
-requeues a preempted run that then resumes (with fake sbatch / sacct / scontrol / srun on PATH)."""
+requeues a preempted run that then resumes (with fake sbatch / sacct / scontrol / srun on PATH). Every wait has a deadline."""
 import json
 import os
 import pickle
@@ -44,6 +44,26 @@ def cells(runs):
 
 def flags(run):
     return run.command(50_000, [])[2:]
+
+
+def wait_until(condition, what, timeout=120, proc=None, poll=0.05):
+    """Polls condition() until it holds; fails naming `what` after `timeout` seconds, or as soon as proc exits."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            out = proc.communicate()
+            pytest.fail(f"the process exited ({proc.returncode}) before {what}: {out}")
+        if time.monotonic() > deadline:
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+            pytest.fail(f"no {what} after {timeout} s")
+        time.sleep(poll)
+
+
+def test_wait_until_fails_at_its_deadline():
+    with pytest.raises(pytest.fail.Exception, match="no thing that never happens after 0.2 s"):
+        wait_until(lambda: False, "thing that never happens", timeout=0.2)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -238,9 +258,8 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     # its own process group, as a terminal's foreground job: Ctrl-C sends SIGINT to every process in it
     proc = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=subprocess_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    while not (runs / "Hopper-v5__TD3__1" / "checkpoint.pt").exists():  # the first at step 100
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
+    wait_until(lambda: (runs / "Hopper-v5__TD3__1" / "checkpoint.pt").exists(), "first checkpoint (step 100)",
+               proc=proc)
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == sweep.EXIT_REQUEUE, out + err
@@ -349,9 +368,7 @@ def test_a_preempted_slurm_job_requeues_and_resumes_and_the_sweep_follows_it(tmp
     follower = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     folder = tmp_path / "runs" / "sweep" / "submitit"
-    while not (folder / "1234_1_submitted.pkl").exists():
-        assert follower.poll() is None, follower.communicate()
-        time.sleep(0.1)
+    wait_until(lambda: (folder / "1234_1_submitted.pkl").exists(), "submitted job array", proc=follower)
     task = dict(env, SUBMITIT_EXECUTOR="slurm", SLURM_ARRAY_JOB_ID="1234", SLURM_PROCID="0", SLURM_NTASKS="1",
                 SLURM_LOCALID="0", SLURM_NODEID="0")
     command = [sys.executable, "-u", "-m", "submitit.core._submit", str(folder)]
@@ -359,9 +376,7 @@ def test_a_preempted_slurm_job_requeues_and_resumes_and_the_sweep_follows_it(tmp
     run_dir = tmp_path / "runs" / "Hopper-v5__TD3__1"
     job = subprocess.Popen(command, cwd=tmp_path, env=task0, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
-    while not (run_dir / "checkpoint.pt").exists():  # step 100 of 400
-        assert job.poll() is None, job.communicate()
-        time.sleep(0.05)
+    wait_until(lambda: (run_dir / "checkpoint.pt").exists(), "checkpoint at step 100 of 400", proc=job)
     job.send_signal(signal.SIGUSR2)  # what Slurm sends --signal's seconds before the time limit
     out, _ = job.communicate(timeout=120)
     assert "requeue 1234_0" in (record / "scontrol").read_text(), out
