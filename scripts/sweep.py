@@ -1,24 +1,69 @@
 """Runs a grid of training runs (env ids x seeds x the paper's variants), locally or as a Slurm job array.
 
-Every run gets the folder runs/{env_id}__{variant}__{seed}, so running the same sweep again skips the runs that
-finished, resumes the unfinished ones from their checkpoints and reruns the failed ones.
+Every run gets the folder runs/{env_id}__{variant}__{seed}. Before anything starts, the sweep compares each
+existing folder's args.json with the command it would run (both parsed by the script's own Args) and gives
+every run one state; running the same sweep again does what the state says:
 
-    python scripts/sweep.py --table 1 --dry-run                  # the commands of the paper's Table 1
+    done         final.json, and the run's flags are the planned ones: skipped
+    extend       done, but the planned --total-timesteps is larger: continued from its checkpoint (--resume)
+    resume       a checkpoint, no final.json: continued from the checkpoint's step (to the planned budget)
+    new          no folder: started
+    rerun        a folder without a checkpoint (the run failed before its first one): moved aside to
+                 runs/NAME.failed-N and started again
+    mismatched   a flag that changes the learning differs from the plan (which flags is printed): left alone;
+                 --rerun-mismatched moves the folder aside to runs/NAME.mismatched-N and starts the run again
+    diverged     the last attempt stopped on a NaN/inf loss: left alone, shown with its step; --rerun-failed
+                 moves the folder aside (NAME.failed-N) and starts it again from step 0
+    failed 3 times   the last 3 attempts failed (crash, kill, refused input) without getting past the step they
+                 started from: left alone until --rerun-failed (as for diverged)
+    running      queued or running in another sweep on this machine, or on Slurm: left alone
+
+Flags that do not change the learning (FREE_ON_RESUME below) may differ: a resumed or extended run takes the
+planned values. seed and run_name are part of the folder and resume is the sweep's own; they never differ.
+
+Failures. The scripts exit 0 when done, 75 when SIGTERM stopped them after a checkpoint (the next call
+resumes), 65 when training diverged, 74 when the disk is full, 1 on bad input or a crash, 143 on SIGTERM
+without a checkpoint, 130 on Ctrl-C, and negative when a signal killed them. Every attempt is recorded in
+runs/sweep/NAME.attempts.json (the run's own folder gets nothing from the sweep). A diverged run is not retried
+by later calls (it would diverge again); a full disk stops the sweep from starting further runs in that call
+(exit 74; a later call retries); a crash or kill is retried (resumed from its checkpoint, or rerun) by later
+calls, until 3 attempts in a row failed without progress. --rerun-failed starts diverged and given-up runs
+again; deleting runs/sweep/NAME.attempts.json makes the next call retry a given-up run from its checkpoint.
+
+    python scripts/sweep.py --table 1 --dry-run                  # each run's state and command
     python scripts/sweep.py --table 3 --jobs 2                   # two runs at a time on this machine
     python scripts/sweep.py --script aeq_td3.py --env-ids Hopper-v5 --seeds 1 2 --variants AEQ-TD3 TD3 \\
         -- --total-timesteps 100000                              # after --: extra flags for every run
     python scripts/sweep.py --table 2 --executor slurm --partition gpu --time 12:00:00 --gpus-per-run 1
+
+The extra flags after -- are checked against every script of the grid before anything starts (a flag a script
+does not know or a value it refuses: a one-line error, exit 2).
+
+Following long runs: each run's output goes to runs/sweep/NAME.log (`tail -f runs/sweep/NAME.log`); the
+scripts write a `[status] step k/n (p%) ... ETA ...` line there at every evaluation and every few minutes. The
+sweep prints every running run's step, total and ETA every --status-every seconds, and --dry-run shows them
+for the runs another sweep or Slurm is running. On Slurm the sweep reads the jobs' states from sacct, and
+refuses to go on when sacct does not answer (it would otherwise start live runs a second time).
+
+Exit status: 0 when nothing is left that this command can do (every run done, or left alone with a message),
+1 when a run failed or diverged in this call (or on bad input), 2 for bad extra flags, 74 when a full disk
+stopped it, 75 when runs were stopped or not started (rerun the same command).
 """
 import argparse
+import contextlib
+import dataclasses
+import importlib
+import io
 import json
 import os
+import re
 import shlex
 import signal
 import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cloudpickle
@@ -29,14 +74,29 @@ from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = Path("runs")  # the scripts write runs/{run_name} under the current directory
-LOGS = RUNS / "sweep"  # per-run logs (NAME.log), job markers (NAME.job) and submitit's folder
+LOGS = RUNS / "sweep"  # per-run logs (NAME.log), attempts (NAME.attempts.json), job markers (NAME.job), submitit's
 EXIT_REQUEUE = 75  # a script stopped by SIGTERM exits with this after writing its checkpoint
+EXIT_DIVERGED = 65  # a NaN/inf loss ("error: training diverged by step N ...")
+EXIT_DISK_FULL = 74  # "error: ... no space left ..."; the sweep exits with it too when a full disk stopped it
+EXIT_SIGTERM = 143  # SIGTERM before any checkpoint
+EXIT_CTRL_C = 130
+EXIT_BAD_EXTRA = 2  # an extra flag after -- that a script of the grid does not take
+MAX_FAILURES = 3  # attempts in a row that fail without progress before the sweep leaves a run alone
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
 SLURM_SIGNAL_DELAY_S = 120  # Slurm warns the job this long before its time limit (> STOP_TIMEOUT_S)
 SLURM_MAX_REQUEUES = 20  # time-limit requeues per run: a 2M-step run may need several --time slots
 # sacct states of a job that will still run (PREEMPTED is final: a requeued job shows REQUEUED, then PENDING)
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "CONFIGURING", "COMPLETING",
                      "SUSPENDED", "RESIZING", "SIGNALING", "STAGE_OUT"}
+
+# The Args fields a resumed run may take new values of (total_timesteps only larger): they do not change what
+# the run learns, so a run whose args.json differs from the plan only in these is no mismatch. The scripts
+# accept exactly these on --resume. scripts/report.py reads this too: a table cell ignores them (but
+# total_timesteps, which is a different experiment).
+FREE_ON_RESUME = ("total_timesteps", "checkpoint_frequency", "save_model", "track", "wandb_project_name",
+                  "wandb_entity")
+# The fields that never count as a mismatch: seed and run_name are the folder's name, resume is the sweep's.
+FOLDER_FIELDS = ("seed", "run_name", "resume")
 
 # The paper's rows: name -> (script, the flags that differ from the script's defaults). The name is each run's
 # --exp-name, which scripts/report.py groups by.
@@ -88,33 +148,23 @@ SWEEP_FLAGS = ("--run-name", "--exp-name", "--env-id", "--seed", "--resume", "--
 
 
 class UsageError(Exception):
-    """Bad input, reported as one line."""
+    """Bad input, reported as one line (exit 1, or exit_code)."""
+
+    def __init__(self, message, exit_code=1):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# A run's folder: its state, and moving a failed one aside
+# A run's folder and its record of attempts (runs/sweep/NAME.attempts.json; the run folder gets nothing)
 
 
-def run_state(run_dir):
-    """done (final.json), resume (a checkpoint, no final.json), rerun (a folder without either) or fresh."""
-    run_dir = Path(run_dir)
-    if (run_dir / "final.json").exists():
-        return "done"
-    if (run_dir / "checkpoint.pt").exists():
-        return "resume"
-    return "rerun" if run_dir.exists() else "fresh"
-
-
-def failed_name(run_dir):
-    """The first free runs/NAME.failed-N, where a failed run's folder is kept."""
+def failed_name(run_dir, kind="failed"):
+    """The first free runs/NAME.{kind}-N, where a failed (or mismatched) run's folder is kept."""
     n = 1
-    while Path(f"{run_dir}.failed-{n}").exists():
+    while Path(f"{run_dir}.{kind}-{n}").exists():
         n += 1
-    return Path(f"{run_dir}.failed-{n}")
-
-
-def with_resume(command, state, run_dir):
-    return list(command) + (["--resume", str(run_dir)] if state == "resume" else [])
+    return Path(f"{run_dir}.{kind}-{n}")
 
 
 def read_final(run_dir):
@@ -122,9 +172,149 @@ def read_final(run_dir):
         return json.load(f)
 
 
+def checkpoint_step(run_dir):
+    """The global step of runs/NAME/checkpoint.pt (mmap: cheap even for a large buffer), None without one."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.exists():
+        return None
+    import torch  # only here: the sweep itself never needs it otherwise
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
+    except Exception:  # unreadable (the script says why when it resumes)
+        return None
+
+
+def has_flag(command, flag):
+    return any(a == flag or a.startswith(flag + "=") for a in command)
+
+
+def resume_command(command, total, run_dir):
+    """The planned command, continuing runs/NAME: the budget is given explicitly (on --resume an absent flag
+    keeps the run's own value, which may be smaller)."""
+    budget = [] if total is None or has_flag(command, "--total-timesteps") else ["--total-timesteps", str(total)]
+    return [*command, *budget, "--resume", str(run_dir)]
+
+
 def pid_path(name):
     """Where a running job keeps its script's pid (the local sweep stops a run through it)."""
     return LOGS / f"{name}.pid"
+
+
+def attempts_path(name):
+    return LOGS / f"{name}.attempts.json"
+
+
+# What an attempt's exit means. COUNTED ones without progress make a run's streak of failures; NEUTRAL ones
+# neither count nor break it; anything else (done, progress, a reset by --rerun-*) ends the streak.
+COUNTED = ("crashed", "refused", "killed", "terminated", "lost")
+NEUTRAL = ("disk full", "interrupted", "stopped")
+
+
+def read_attempts(name):
+    try:
+        record = json.loads(attempts_path(name).read_text())
+        if isinstance(record, dict) and isinstance(record.get("history"), list):
+            return record
+    except (FileNotFoundError, ValueError):
+        pass
+    return {"open": None, "history": []}
+
+
+def write_attempts(name, record):
+    path = attempts_path(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record["history"] = record["history"][-50:]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, path)
+
+
+def begin_attempt(name, how, start_step):
+    record = read_attempts(name)
+    if record.get("open"):  # an attempt that never reported: its process was killed with its job or sweep
+        record["history"].append(lost_entry(record["open"], start_step))
+    record["open"] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "host": socket.gethostname(),
+                      "how": how, "start_step": start_step or 0}
+    write_attempts(name, record)
+
+
+def end_attempt(name, kind, exit_code, end_step, message):
+    record = read_attempts(name)
+    attempt = record.get("open") or {"start_step": 0}
+    record["open"] = None
+    record["history"].append({**attempt, "ended": time.strftime("%Y-%m-%d %H:%M:%S"), "kind": kind,
+                              "exit": exit_code, "end_step": end_step or 0, "message": message})
+    write_attempts(name, record)
+    return record["history"][-1]
+
+
+def lost_entry(attempt, end_step):
+    return {**attempt, "ended": None, "kind": "lost", "exit": None, "end_step": end_step or 0,
+            "message": "ended without a report (its job or sweep was killed)"}
+
+
+def reset_attempts(name, why):
+    record = read_attempts(name)
+    if record["history"] or record.get("open"):
+        record["open"] = None
+        record["history"].append({"kind": "reset", "ended": time.strftime("%Y-%m-%d %H:%M:%S"), "message": why})
+        write_attempts(name, record)
+
+
+def failure_streak(history):
+    """The attempts at the end of history that failed without getting past the step they started from."""
+    n = 0
+    for entry in reversed(history):
+        progressed = entry.get("end_step", 0) > entry.get("start_step", 0)
+        if entry["kind"] in COUNTED and not progressed:
+            n += 1
+        elif not (entry["kind"] in NEUTRAL and not progressed):
+            break
+    return n
+
+
+def last_outcome(history):
+    """The last attempt that was not neutral (None if none)."""
+    return next((e for e in reversed(history) if e["kind"] not in NEUTRAL), None)
+
+
+DIVERGED_LINE = re.compile(r"training diverged by step (\d+)")
+
+
+def classify(exit_code, message, finished):
+    """What an attempt's exit code and last line of output mean (the scripts before and after their exit codes
+    were split: a divergence or a full disk also showed as exit 1 with its message)."""
+    if exit_code == 0:
+        return "done" if finished else "crashed"
+    if exit_code == EXIT_REQUEUE:
+        return "stopped"
+    if exit_code == EXIT_CTRL_C:
+        return "interrupted"
+    if exit_code == EXIT_DIVERGED or DIVERGED_LINE.search(message):
+        return "diverged"
+    if exit_code == EXIT_DISK_FULL or "no space left" in message.lower():
+        return "disk full"
+    if exit_code == EXIT_SIGTERM:
+        return "terminated"
+    if exit_code is not None and exit_code < 0:
+        return "killed"
+    return "refused" if message.startswith("error:") else "crashed"
+
+
+def describe(entry):
+    """One line for an attempt's outcome."""
+    kind, message = entry["kind"], entry.get("message") or ""
+    if kind == "diverged":
+        found = DIVERGED_LINE.search(message)
+        return f"diverged at step {found[1]}" if found else "diverged"
+    if kind == "killed":
+        return message
+    return f"{kind} (exit {entry.get('exit')}): {message}" if message else f"{kind} (exit {entry.get('exit')})"
+
+
+def last_line(text):
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[-1] if lines else ""
 
 
 def log_tail(path, lines=15):
@@ -135,19 +325,50 @@ def log_tail(path, lines=15):
         return ["(no log)"]
 
 
+STATUS_LINE = re.compile(r"\[status\] step (\d+)/(\d+) \((\d+)%\)\s+(\S+) steps/s\s+ETA (\S+)\s+last eval (.*?)\s*$")
+
+
+def run_status(name, now=None):
+    """The last `[status] step k/n (p%) ... ETA ...` line the script wrote to runs/sweep/NAME.log, as
+    "step k/n (p%), ETA h:mm:ss, last eval ..." (with the line's age when it is over a minute), or None."""
+    path = LOGS / f"{name}.log"
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 65536))
+            tail = f.read().decode(errors="replace")
+        age = (now or time.time()) - path.stat().st_mtime
+    except OSError:
+        return None
+    found = [m for m in map(STATUS_LINE.search, tail.splitlines()) if m]
+    if not found:
+        return None
+    step, total, percent, speed, eta, last_eval = found[-1].groups()
+    text = f"step {step}/{total} ({percent}%), {speed} steps/s, ETA {eta}, last eval {last_eval}"
+    return text + (f" ({format_age(age)} ago)" if age >= 60 else "")
+
+
+def format_age(seconds):
+    minutes = int(seconds // 60)
+    return f"{minutes} min" if minutes < 120 else f"{minutes // 60} h"
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The job: one run of a script, as a subprocess that submitit can checkpoint and requeue
 
 
 class RunJob(submitit.helpers.Checkpointable):
-    """Runs one script command in `cwd`, its output appended to `log`; resumes or moves aside by the folder's state.
+    """Runs one script command in `cwd`, its output appended to `log`; resumes, extends or moves aside by the
+    folder's state, and records the attempt's outcome in runs/sweep/NAME.attempts.json.
 
     The state is read when the job starts, not when it is submitted, so a job that Slurm requeues (preemption,
-    time limit, node failure) resumes from whatever checkpoint the previous attempt left.
+    time limit, node failure) resumes from whatever checkpoint the previous attempt left. `total` is the
+    planned budget: a finished run below it is extended.
     """
 
-    def __init__(self, name, command, cwd, log, env):
+    def __init__(self, name, command, cwd, log, env, total=None):
         self.name, self.command, self.cwd, self.log, self.env = name, list(command), str(cwd), str(log), dict(env)
+        self.total = total
         self._proc = None
 
     @property
@@ -164,21 +385,38 @@ class RunJob(submitit.helpers.Checkpointable):
         env["PYTHONUNBUFFERED"] = "1"
         return env
 
+    def start_state(self):
+        """(how, command, start step): how one of done / extend / resume / rerun / fresh."""
+        run_dir, has_checkpoint = self.run_dir, (self.run_dir / "checkpoint.pt").exists()
+        if (run_dir / "final.json").exists():
+            reached = read_final(run_dir).get("global_step", 0)
+            if self.total is None or reached >= self.total:
+                return "done", None, reached
+            if not has_checkpoint:
+                raise RuntimeError(f"{self.name}: finished at step {reached} without a checkpoint.pt to extend it "
+                                   f"to {self.total} from")
+            return "extend", resume_command(self.command, self.total, run_dir), checkpoint_step(run_dir)
+        if has_checkpoint:
+            return "resume", resume_command(self.command, self.total, run_dir), checkpoint_step(run_dir)
+        if run_dir.exists():
+            os.rename(run_dir, failed_name(run_dir))  # keep what the failed attempt wrote
+            return "rerun", self.command, 0
+        return "fresh", self.command, 0
+
     def __call__(self):
         os.chdir(self.cwd)
-        state = run_state(self.run_dir)
-        if state == "done":
-            return {"status": "done", "state": state, **read_final(self.run_dir)}
-        if state == "rerun":
-            os.rename(self.run_dir, failed_name(self.run_dir))  # keep what the failed attempt wrote
-        command = with_resume(self.command, state, self.run_dir)
+        how, command, start_step = self.start_state()
+        if how == "done":
+            return {"status": "done", "state": how, **read_final(self.run_dir)}
         Path(self.log).parent.mkdir(parents=True, exist_ok=True)
         usr_sig = JobEnvironment._usr_sig()
+        begin_attempt(self.name, how, start_step)
         with open(self.log, "a") as log:
             threads = self.env.get("OMP_NUM_THREADS")
-            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {state}, "
+            log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {how}, "
                       f"OMP_NUM_THREADS={threads}: {shlex.join(command)}\n")
             log.flush()
+            start = log.tell()
             # the script ignores submitit's timeout signal (its default action would kill it without a
             # checkpoint): checkpoint() below stops it with SIGTERM instead
             self._proc = subprocess.Popen(command, cwd=self.cwd, env=self.child_env(), stdout=log,
@@ -193,14 +431,21 @@ class RunJob(submitit.helpers.Checkpointable):
             finally:
                 pid_file.unlink(missing_ok=True)
             log.write(f"=== exit {rc}\n")
-        if rc == 0 and (self.run_dir / "final.json").exists():
-            return {"status": "done", "state": state, **read_final(self.run_dir)}
-        if rc == EXIT_REQUEUE:
+        with open(self.log, errors="replace") as f:
+            f.seek(start)
+            message = last_line(f.read().rsplit("=== exit", 1)[0])
+        if rc < 0:
+            message = f"killed by {signal.Signals(-rc).name}" if -rc in signal.valid_signals() else f"killed ({rc})"
+        finished = (self.run_dir / "final.json").exists()
+        kind = classify(rc, message, finished)
+        end_attempt(self.name, kind, rc, checkpoint_step(self.run_dir), message)
+        if kind == "done":
+            return {"status": "done", "state": how, **read_final(self.run_dir)}
+        if kind == "stopped":
             if os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
                 time.sleep(STOP_TIMEOUT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
-            return {"status": "stopped", "state": state}
-        raise RuntimeError(f"{self.name}: {Path(command[1]).name} exited with {rc}"
-                           + (" without writing final.json" if rc == 0 else "") + f" (log: {self.log})")
+            return {"status": "stopped", "state": how}
+        raise RuntimeError(f"{self.name}: {Path(command[1]).name} {kind}, exit {rc}: {message} (log: {self.log})")
 
     def checkpoint(self, *args, **kwargs):
         """Called by submitit on Slurm's timeout or preemption signal: stop the script, which writes its
@@ -214,7 +459,10 @@ class RunJob(submitit.helpers.Checkpointable):
                 pass  # requeue anyway: the next attempt resumes from the last periodic checkpoint
         with open(self.log, "a") as log:
             log.write(f"=== exit {proc.returncode if proc else None}, requeued by submitit\n")
-        return submitit.helpers.DelayedSubmission(RunJob(self.name, self.command, self.cwd, self.log, self.env))
+        if proc is not None:
+            end_attempt(self.name, "stopped", proc.returncode, checkpoint_step(self.run_dir), "requeued by submitit")
+        return submitit.helpers.DelayedSubmission(RunJob(self.name, self.command, self.cwd, self.log, self.env,
+                                                         self.total))
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -246,13 +494,12 @@ class Run:
     def script(self):
         return VARIANTS[self.variant][0]
 
-    def command(self, checkpoint_frequency, extra, state="fresh"):
-        """The script's command line; with state "resume", the same plus --resume runs/NAME."""
+    def command(self, checkpoint_frequency, extra):
+        """The script's command line for a fresh run (resume_command() continues one)."""
         script, flags = VARIANTS[self.variant]
-        command = [sys.executable, str(ROOT / script), "--run-name", self.name, "--exp-name", self.variant,
-                   "--env-id", self.env_id, "--seed", str(self.seed), *flags,
-                   "--checkpoint-frequency", str(checkpoint_frequency), *extra]
-        return with_resume(command, state, RUNS / self.name)
+        return [sys.executable, str(ROOT / script), "--run-name", self.name, "--exp-name", self.variant,
+                "--env-id", self.env_id, "--seed", str(self.seed), *flags,
+                "--checkpoint-frequency", str(checkpoint_frequency), *extra]
 
 
 def expand(args):
@@ -297,9 +544,60 @@ def check_scripts(runs):
             raise UsageError(f"{run.script} (needed by {run.variant}) is not in {ROOT}")
 
 
-def check_extra(extra, runs):
-    """The extra flags must not change a run's identity: its folder, name, env, seed, or its variant's flags
-    (--total-timesteps excepted: a budget, which may also grow on resume)."""
+# ---------------------------------------------------------------------------------------------------------------
+# The planned command as the script's Args, and the extra flags checked against every script of the grid
+
+_SCRIPT_MODULES = {}
+
+
+def script_module(script):
+    """aeq_td3 / aeq_sac imported from the repository root (importing a script has no side effects)."""
+    name = Path(script).stem
+    if name not in _SCRIPT_MODULES:
+        if str(ROOT) not in sys.path:
+            sys.path.insert(0, str(ROOT))
+        _SCRIPT_MODULES[name] = importlib.import_module(name)
+    return _SCRIPT_MODULES[name]
+
+
+def tyro_parse(script, flags):
+    """(the Args the flags mean, as args.json would hold them, None) or (None, tyro's complaint in one line)."""
+    import tyro
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        try:
+            parsed = tyro.cli(script_module(script).Args, args=list(flags))
+        except SystemExit:
+            parsed = None
+    if parsed is None:
+        return None, tyro_message(out.getvalue())
+    return json.loads(json.dumps(dataclasses.asdict(parsed))), None  # as JSON has them: tuples become lists
+
+
+def tyro_message(text):
+    """The message inside tyro's boxed error (between its first two rules), on one line."""
+    lines = [line.strip() for line in text.splitlines()]
+    rules = [k for k, line in enumerate(lines) if line and set(line) <= {"-", "─", "━"}]
+    body = lines[rules[0] + 1:rules[1]] if len(rules) >= 2 else lines
+    return " ".join(line for line in body if line) or "not accepted"
+
+
+def script_flags(script):
+    """The --flags a script takes: its Args fields (dashes or underscores), --no-X for a boolean X."""
+    flags = set()
+    for f in dataclasses.fields(script_module(script).Args):
+        for name in {f.name, f.name.replace("_", "-")}:
+            flags.add(f"--{name}")
+            if f.type in (bool, "bool"):
+                flags.add(f"--no-{name}")
+                flags.add(f"--no_{name}")
+    return flags
+
+
+def check_extra(extra, runs, checkpoint_frequency, sweep_options=()):
+    """The extra flags must not change a run's identity (its folder, name, env, seed, or its variant's flags;
+    --total-timesteps excepted: a budget), and every script of the grid must take them: exit 1, resp. 2."""
     names = {a.split("=", 1)[0] for a in extra if a.startswith("--")}
     for flag in SWEEP_FLAGS:
         if flag in names:
@@ -308,6 +606,188 @@ def check_extra(extra, runs):
         owned = {f for f in VARIANTS[run.variant][1] if f.startswith("--")} - {"--total-timesteps"}
         if names & owned:
             raise UsageError(f"{sorted(names & owned)[0]} is set by the variant {run.variant}; choose another variant")
+    if not extra:
+        return
+    for script in sorted({run.script for run in runs}):
+        known = script_flags(script)
+        for a in extra:
+            flag = a.split("=", 1)[0]
+            if a.startswith("--") and flag not in known:
+                hint = " (a flag of the sweep: put it before --)" if flag in sweep_options else ""
+                raise UsageError(f"{flag} after --: {script} has no such flag{hint}", EXIT_BAD_EXTRA)
+    for variant in dict.fromkeys(run.variant for run in runs):
+        run = next(r for r in runs if r.variant == variant)
+        _, complaint = tyro_parse(run.script, run.command(checkpoint_frequency, extra)[2:])
+        if complaint is not None:
+            raise UsageError(f"the flags after -- do not parse for {run.script} ({variant}): {complaint}",
+                             EXIT_BAD_EXTRA)
+
+
+def planned_args(runs, checkpoint_frequency, extra):
+    """{run name: the Args dict its planned command means} (tyro runs once per variant: the runs of a variant
+    differ only in the flags the sweep sets)."""
+    by_variant, planned = {}, {}
+    for run in runs:
+        if run.variant not in by_variant:
+            parsed, complaint = tyro_parse(run.script, run.command(checkpoint_frequency, extra)[2:])
+            if complaint is not None:  # the variants' own flags are the sweep's: a bug, not a user's input
+                raise UsageError(f"{run.script} refuses the planned command of {run.variant}: {complaint}")
+            by_variant[run.variant] = parsed
+        planned[run.name] = {**by_variant[run.variant], "env_id": run.env_id, "seed": run.seed, "run_name": run.name}
+    return planned
+
+
+def flag_name(field_name):
+    return "--" + field_name.replace("_", "-")
+
+
+def show_value(value):
+    if isinstance(value, list):
+        return " ".join(map(str, value)) or "(none)"
+    return str(value)
+
+
+def mismatches(saved, planned, script):
+    """Why a run folder is not the planned run: ["--num-q 3 in the run, 2 planned", ...]; [] when it is (it may
+    still differ in FREE_ON_RESUME, and its budget may grow)."""
+    if saved is None:
+        return ["no readable args.json"]
+    if saved.get("script") != Path(script).stem:
+        return [f"made by {saved.get('script')}, planned {Path(script).stem}"]
+    args, missing = saved["args"], "(absent)"
+    out = []
+    for key in sorted(set(args) | set(planned)):
+        if key in FOLDER_FIELDS or key in FREE_ON_RESUME:
+            continue
+        if args.get(key, missing) != planned.get(key, missing):
+            out.append(f"{flag_name(key)} {show_value(args.get(key, missing))} in the run, "
+                       f"{show_value(planned.get(key, missing))} planned")
+    run_total, total = args.get("total_timesteps"), planned["total_timesteps"]
+    if not isinstance(run_total, int):
+        out.append(f"--total-timesteps {show_value(run_total)} in the run, {total} planned")
+    elif run_total > total:
+        out.append(f"--total-timesteps {run_total} in the run, {total} planned (a run's budget only grows)")
+    return out
+
+
+def free_changes(saved, planned):
+    """The FREE_ON_RESUME flags a resumed run takes new values of, as 'the flag new (was old)'."""
+    args = saved["args"]
+    return [f"{flag_name(k)} {show_value(planned[k])} (was {show_value(args[k])})"
+            for k in FREE_ON_RESUME if k != "total_timesteps" and k in args and k in planned and args[k] != planned[k]]
+
+
+def read_args_json(run_dir):
+    try:
+        saved = json.loads((Path(run_dir) / "args.json").read_text())
+        return saved if isinstance(saved, dict) and isinstance(saved.get("args"), dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Each run's state
+
+
+TO_RUN = ("extend", "resume", "new", "rerun")
+
+
+@dataclass
+class Plan:
+    """A run's state (done / extend / resume / new / rerun / mismatched / diverged / failed / running), what is
+    shown beside its name, and for the states that run: the command's budget and where the folder goes first."""
+    run: Run
+    state: str
+    note: str = ""
+    total: int | None = None
+    move_to: Path | None = None  # moved aside by the sweep before the run starts (--rerun-mismatched/-failed)
+    reset: str = ""  # why the run's attempt record starts over (--rerun-mismatched/-failed)
+    command: list = field(default_factory=list)
+
+
+def plan(runs, args, dry_run=False):
+    """[Plan] of every run, in the grid's order. Raises UsageError when sacct does not answer."""
+    live = live_jobs([r.name for r in runs])
+    planned = planned_args(runs, args.checkpoint_frequency, args.extra)
+    return [plan_run(run, planned[run.name], live.get(run.name), args, dry_run) for run in runs]
+
+
+def plan_run(run, planned, live, args, dry_run):
+    """The run's state, in this order: running (a live job); done or mismatched (the folder against the plan);
+    diverged or failed 3 times (its attempt record); extend, resume, rerun or new (the folder)."""
+    name, run_dir, total = run.name, RUNS / run.name, planned["total_timesteps"]
+    command = run.command(args.checkpoint_frequency, args.extra)
+    if live is not None:
+        status = run_status(name)
+        return Plan(run, "running", f"{live}" + (f": {status}" if status else ": no [status] line in its log yet"))
+    has_final, has_checkpoint = (run_dir / "final.json").exists(), (run_dir / "checkpoint.pt").exists()
+    saved, differ = None, []
+    if has_final or has_checkpoint:  # a folder without either failed before its first checkpoint: a rerun
+        saved = read_args_json(run_dir)
+        differ = mismatches(saved, planned, run.script)
+        run_total = saved["args"].get("total_timesteps") if saved else None
+        if not differ and has_final and total > run_total and not has_checkpoint:
+            differ = [f"--total-timesteps {run_total} in the run, {total} planned, and no checkpoint.pt to extend "
+                      "it from"]
+        if not differ and has_final and total == run_total:
+            final = read_final(run_dir)
+            return Plan(run, "done", f"final score {final.get('final_score', float('nan')):.1f} at step "
+                                     f"{final.get('global_step')}")
+    if differ:
+        if not args.rerun_mismatched:
+            return Plan(run, "mismatched", "; ".join(differ) + " (--rerun-mismatched moves it aside and starts it "
+                                                               "again)")
+        move_to = failed_name(run_dir, "mismatched")
+        return Plan(run, "rerun", f"--rerun-mismatched ({'; '.join(differ)}), moving {run_dir} to {move_to}",
+                    total, move_to, "--rerun-mismatched", command)
+
+    record = read_attempts(name)
+    history = list(record["history"])
+    if record.get("open"):  # the last attempt never reported (killed together with its job or sweep)
+        history.append(lost_entry(record["open"], checkpoint_step(run_dir)))
+        if not dry_run:
+            record["history"], record["open"] = history, None
+            write_attempts(name, record)
+    last, streak = last_outcome(history), failure_streak(history)
+    if last is not None and last["kind"] == "diverged" or streak >= MAX_FAILURES:
+        why = describe(last) if last["kind"] == "diverged" else f"failed {streak} times, the last: {describe(last)}"
+        if not args.rerun_failed:
+            state = "diverged" if last["kind"] == "diverged" else "failed"
+            return Plan(run, state, f"{why}; left alone (--rerun-failed starts it again from step 0)")
+        move_to = failed_name(run_dir) if run_dir.exists() else None
+        return Plan(run, "rerun", f"--rerun-failed after it {why}"
+                    + (f", moving {run_dir} to {move_to}" if move_to else ""), total, move_to, "--rerun-failed",
+                    command)
+
+    if not run_dir.exists():
+        return Plan(run, "new", streak_note(streak, last).lstrip(), total, command=command)
+    if not has_final and not has_checkpoint:  # failed before its first checkpoint: nothing to resume
+        return Plan(run, "rerun", f"moving the failed {run_dir} to {failed_name(run_dir)}" + streak_note(streak, last),
+                    total, command=command)
+    changes = free_changes(saved, planned)
+    also = f", with {', '.join(changes)}" if changes else ""
+    if has_final:
+        return Plan(run, "extend", f"from {run_total} to {total} steps{also}" + streak_note(streak, last), total,
+                    command=resume_command(command, total, run_dir))
+    step = checkpoint_step(run_dir)
+    return Plan(run, "resume", f"at step {step if step is not None else '?'} of {total}{also}"
+                + streak_note(streak, last), total, command=resume_command(command, total, run_dir))
+
+
+def streak_note(streak, last):
+    if not streak:
+        return ""
+    times = "once" if streak == 1 else f"{streak} times"
+    return f" (failed {times} without progress, the last: {describe(last)}; left alone after {MAX_FAILURES})"
+
+
+def prepare(entry):
+    """Just before a planned run starts: move its folder aside and start its attempt record over if the plan
+    says so."""
+    if entry.move_to is not None and (RUNS / entry.run.name).exists():
+        os.rename(RUNS / entry.run.name, entry.move_to)
+    if entry.reset:
+        reset_attempts(entry.run.name, entry.reset)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -331,7 +811,7 @@ def live_jobs(names):
     slurm = {n: m["job_id"] for n, m in markers.items() if m["executor"] == "slurm"}
     for name, m in markers.items():
         if m["executor"] == "local" and m["host"] == socket.gethostname() and submitit_alive(int(m["job_id"])):
-            live[name] = f"running in another sweep on this machine (pid {m['job_id']})"
+            live[name] = f"in another sweep on this machine (pid {m['job_id']})"
     if slurm:
         states = slurm_states(sorted(set(slurm.values())))
         for name, job_id in slurm.items():
@@ -355,16 +835,25 @@ def submitit_alive(pid):
 
 
 def slurm_states(job_ids):
-    """{job_id: sacct State} for array tasks like 1234_5; {} where sacct is not available."""
+    """{job_id: sacct State} for array tasks like 1234_5. When sacct does not answer (not installed, accounting
+    off, a timeout, an error) the sweep cannot tell which earlier jobs still run, and refuses to guess: a live
+    run submitted again would have two jobs writing one folder."""
     command = ["sacct", "-o", "JobID,State", "--parsable2"]
     for array_id in sorted({j.split("_")[0] for j in job_ids}):
         command += ["-j", array_id]
+    hint = ("cannot tell whether the Slurm jobs of earlier sweeps still run; rerun when sacct answers "
+            "(or delete runs/sweep/NAME.job of jobs known to be over)")
     try:
-        out = subprocess.run(command, capture_output=True, text=True, timeout=60).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        return {}
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    except OSError as e:
+        raise UsageError(f"sacct failed ({e.strerror or e}): {hint}") from None
+    except subprocess.TimeoutExpired:
+        raise UsageError(f"sacct did not answer in 60 s: {hint}") from None
+    if proc.returncode != 0:
+        said = last_line(proc.stderr) or last_line(proc.stdout) or "no output"
+        raise UsageError(f"sacct failed (exit {proc.returncode}: {said}): {hint}")
     # submitit's reader, which expands pending ranges such as 1234_[3-9%2]
-    return {job_id: info.get("State", "") for job_id, info in SlurmInfoWatcher().read_info(out).items()}
+    return {job_id: info.get("State", "") for job_id, info in SlurmInfoWatcher().read_info(proc.stdout).items()}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -421,6 +910,12 @@ def job_env(args):
     return {"OMP_NUM_THREADS": str(args.cpus_per_run), "MKL_NUM_THREADS": str(args.cpus_per_run)}
 
 
+def make_job(entry, args, env):
+    run = entry.run
+    return RunJob(run.name, run.command(args.checkpoint_frequency, args.extra), Path.cwd(), LOGS / f"{run.name}.log",
+                  env, entry.total)
+
+
 def submit_local(executor, job):
     # the job's processes ignore Ctrl-C (they inherit SIG_IGN): the sweep stops them itself, with a checkpoint
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -440,93 +935,137 @@ def stop_local(names):
             pass  # not started yet, or already finished
 
 
-def outcome(job):
-    """(status, details) of a finished submitit job: done / stopped / failed."""
-    exception = job.exception()
-    if exception is not None:
-        return "failed", {}
-    result = job.result()
-    return result["status"], result
+def outcome(job, name, submitted_at):
+    """(status, details) of a finished submitit job: done / stopped / failed; a failure's details are its
+    attempt record's entry (kind, exit, message)."""
+    if job.exception() is None:
+        result = job.result()
+        return result["status"], result
+    record = read_attempts(name)
+    if record.get("open"):  # the job died without closing its attempt
+        entry = end_attempt(name, "lost", None, checkpoint_step(RUNS / name), "its job died without a report")
+    elif record["history"] and (record["history"][-1].get("ended") or "") >= submitted_at:
+        entry = record["history"][-1]
+    else:  # it failed before it started the script
+        entry = {"kind": "crashed", "exit": None, "message": last_line(str(job.exception()))}
+    return "failed", entry
 
 
 class Progress:
-    """One line per finished run and, on a terminal, a bar over the runs."""
+    """One line per finished run, every running run's [status] every status_every seconds and, on a terminal,
+    a bar over the runs."""
 
-    def __init__(self, total):
+    def __init__(self, total, status_every=0.0):
         self.bar = tqdm(total=total, unit="run", disable=not sys.stdout.isatty(), dynamic_ncols=True)
-        self.results = {}
+        self.results = {}  # name: (how it started, status, details)
+        self.status_every, self.last_status = status_every, time.time()
 
     def finished(self, run, how, status, details):
-        how = details.get("state", how)  # how the last attempt started: a requeued run resumed
-        self.results[run.name] = (how, status)
+        if how != "rerun":  # how the last attempt started: a requeued run resumed
+            how = details.get("state", how)
+        self.results[run.name] = (how, status, details)
         if status == "done":
             line = (f"done     {run.name}  final score {details['final_score']:.1f}  "
-                    f"wall {details['wall_time_s']:.0f} s" + ("  (resumed)" if how == "resume" else ""))
+                    f"wall {details['wall_time_s']:.0f} s"
+                    + {"resume": "  (resumed)", "extend": "  (extended)", "rerun": "  (rerun)"}.get(how, ""))
         elif status == "stopped":
             line = f"stopped  {run.name}  (checkpoint written: rerun the sweep to resume)"
+        elif details.get("kind") == "diverged":
+            line = (f"diverged {run.name}  {describe(details)}: later sweeps leave it alone (--rerun-failed)  "
+                    f"(log: {LOGS / (run.name + '.log')})")
         else:
-            line = f"failed   {run.name}  (log: {LOGS / (run.name + '.log')})"
+            line = f"failed   {run.name}  {describe(details)}  (log: {LOGS / (run.name + '.log')})"
         self.bar.write(line)
         self.bar.update(1)
+
+    def status(self, names, force=False):
+        """Every running run's step, total and ETA, from the last [status] line of its log."""
+        if not names or not (force or self.status_every and time.time() - self.last_status >= self.status_every):
+            return
+        self.last_status = time.time()
+        for name in names:
+            self.bar.write(f"status   {name}  {run_status(name) or 'no [status] line in its log yet'}")
 
     def close(self):
         self.bar.close()
 
 
 def report_done(jobs, progress):
-    """Reports and drops the finished ones of jobs = {name: (run, how, submitit job)}."""
-    for name in [n for n, (_, _, job) in jobs.items() if job.done()]:
-        run, how, job = jobs.pop(name)
-        progress.finished(run, how, *outcome(job))
+    """Reports and drops the finished ones of jobs = {name: (entry, submitit job, submitted at)}; returns the
+    details of the failures among them."""
+    failures = []
+    for name in [n for n, (_, job, _) in jobs.items() if job.done()]:
+        entry, job, submitted_at = jobs.pop(name)
+        status, details = outcome(job, name, submitted_at)
+        progress.finished(entry.run, entry.state, status, details)
+        if status == "failed":
+            failures.append(details)
+    return failures
 
 
 def wait_for(jobs, progress, poll_s=1.0):
     while jobs:
         report_done(jobs, progress)
+        progress.status(list(jobs))
         if jobs:
             time.sleep(poll_s)
 
 
+def now():
+    return time.strftime("%Y-%m-%d %H:%M:%S")
+
+
 def execute_local(args, executor, todo, progress):
+    """Runs todo, --jobs at a time; returns (the entries not started, the disk-full message or None)."""
     env = job_env(args)
     pending = list(todo)
     running = {}
+    disk_full = None
     try:
         while pending or running:
-            while pending and len(running) < args.jobs:
-                run, how = pending.pop(0)
-                run_job = RunJob(run.name, run.command(args.checkpoint_frequency, args.extra), Path.cwd(),
-                                 LOGS / f"{run.name}.log", env)
-                running[run.name] = (run, how, submit_local(executor, run_job))
-            report_done(running, progress)
+            while pending and len(running) < args.jobs and disk_full is None:
+                entry = pending.pop(0)
+                prepare(entry)
+                running[entry.run.name] = (entry, submit_local(executor, make_job(entry, args, env)), now())
+            for details in report_done(running, progress):
+                if details.get("kind") == "disk full" and disk_full is None:
+                    disk_full = details.get("message") or "no space left on device"
+                    if pending:
+                        progress.bar.write(f"disk full ({disk_full}): not starting the {len(pending)} remaining "
+                                           "runs; free some space and rerun this command")
+            if disk_full is not None and not running:
+                break
+            progress.status(list(running))
             time.sleep(0.5)
     except KeyboardInterrupt:
         progress.bar.write(f"interrupted: stopping {len(running)} running runs with a checkpoint "
                            f"({len(pending)} not started)")
         stop_local(running)
         wait_for(running, progress)
-        return pending
-    return []
+        return pending, disk_full
+    return pending, disk_full
 
 
 def execute_slurm(args, executor, todo, progress):
     env = job_env(args)
-    run_jobs = [RunJob(run.name, run.command(args.checkpoint_frequency, args.extra), Path.cwd(),
-                       LOGS / f"{run.name}.log", env) for run, _ in todo]
+    for entry in todo:
+        prepare(entry)
+    run_jobs = [make_job(entry, args, env) for entry in todo]
+    submitted_at = now()
     with executor.batch():  # one job array
         jobs = [executor.submit(rj) for rj in run_jobs]
-    for (run, _), job in zip(todo, jobs):
-        write_marker(run.name, "slurm", job.job_id)
+    for entry, job in zip(todo, jobs):
+        write_marker(entry.run.name, "slurm", job.job_id)
     array_id = jobs[0].job_id.split("_")[0]
     progress.bar.write(f"submitted Slurm job array {array_id} ({len(jobs)} runs); submitit's files in "
                        f"{LOGS / 'submitit'}")
     if args.no_wait:
-        return []
+        return [], None
     try:
-        wait_for({run.name: (run, how, job) for (run, how), job in zip(todo, jobs)}, progress)
+        wait_for({entry.run.name: (entry, job, submitted_at) for entry, job in zip(todo, jobs)}, progress)
     except KeyboardInterrupt:
         progress.bar.write(f"stopped waiting: the array {array_id} keeps running; rerun this command to follow it")
-    return []
+    return [], None
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -544,7 +1083,7 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def parse(argv):
+def make_parser():
     parser = Parser(
         description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="variants: " + ", ".join(f"{n} ({s}{' ' if f else ''}{' '.join(f)})" for n, (s, f) in VARIANTS.items()))
@@ -557,10 +1096,19 @@ def parse(argv):
     grid.add_argument("--variants", nargs="+", help="the paper's row names (with --table/--fig: a subset of its rows)")
     grid.add_argument("--checkpoint-frequency", type=int, default=50_000,
                       help="each run writes its checkpoint every this many steps (default: 50000)")
-    grid.add_argument("--dry-run", action="store_true", help="print each run's state and command, run nothing")
+    grid.add_argument("--dry-run", action="store_true",
+                      help="print each run's state (done, extend, resume at step k of n, new, rerun, mismatched "
+                           "and the flags, diverged, failed, running with its step and ETA) and command; run nothing")
+    grid.add_argument("--rerun-mismatched", action="store_true",
+                      help="move the folders of mismatched runs aside (runs/NAME.mismatched-N) and run them again")
+    grid.add_argument("--rerun-failed", action="store_true",
+                      help=f"move the folders of diverged runs and of runs that failed {MAX_FAILURES} times aside "
+                           "(runs/NAME.failed-N) and run them again from step 0")
     ex = parser.add_argument_group("where the runs go")
     ex.add_argument("--executor", choices=("local", "slurm"), default="local")
     ex.add_argument("--jobs", type=int, default=1, help="local: runs at once; each gets cores / jobs threads")
+    ex.add_argument("--status-every", type=float, default=300.0, metavar="SECONDS",
+                    help="print every running run's step, total and ETA this often (0: never; default 300)")
     ex.add_argument("--partition", help="slurm: the partition")
     ex.add_argument("--time", help="slurm: each job's time limit; a run that reaches it is requeued and resumes "
                                    "(default 24:00:00)")
@@ -568,6 +1116,11 @@ def parse(argv):
     ex.add_argument("--gpus-per-run", type=int, default=0, help="slurm: GPUs per run")
     ex.add_argument("--array-parallelism", type=int, help="slurm: at most this many runs of the array at once")
     ex.add_argument("--no-wait", action="store_true", help="slurm: submit and return without following the runs")
+    return parser
+
+
+def parse(argv):
+    parser = make_parser()
     if "--" in argv:
         i = argv.index("--")
         argv, extra = argv[:i], argv[i + 1:]
@@ -575,12 +1128,15 @@ def parse(argv):
         extra = []
     args = parser.parse_args(argv)
     args.extra = extra
+    args.sweep_options = set(parser._option_string_actions)
     for name in ("jobs", "cpus_per_run", "checkpoint_frequency", "array_parallelism"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if args.gpus_per_run < 0:
         raise UsageError(f"--gpus-per-run must not be negative, got {args.gpus_per_run}")
+    if args.status_every < 0:
+        raise UsageError(f"--status-every must not be negative, got {args.status_every}")
     if args.executor == "local":
         used = [f"--{n.replace('_', '-')}" for n in ("partition", "time", "cpus_per_run", "gpus_per_run",
                                                       "array_parallelism", "no_wait")
@@ -594,14 +1150,29 @@ def parse(argv):
     return args
 
 
-def plan(runs):
-    """[(run, how)], how one of done / resume / rerun / fresh / running (with its description)."""
-    live = live_jobs([r.name for r in runs])
-    return [(run, live[run.name] if run.name in live else run_state(RUNS / run.name)) for run in runs]
-
-
 def interrupt(signum, frame):
     raise KeyboardInterrupt
+
+
+# how each state reads in the counts
+STATE_COUNTS = (("done", "done"), ("extend", "to extend"), ("resume", "to resume"), ("new", "new"),
+                ("rerun", "to rerun"), ("mismatched", "mismatched"), ("diverged", "diverged"),
+                ("failed", f"failed {MAX_FAILURES} times"), ("running", "running elsewhere"))
+
+
+def state_counts(planned):
+    return ", ".join(f"{sum(e.state == s for e in planned)} {words}" for s, words in STATE_COUNTS)
+
+
+def print_dry_run(planned, args):
+    for entry in planned:
+        state = "failed 3 times" if entry.state == "failed" else entry.state
+        print(f"# {state}: {entry.run.name}" + (f": {entry.note}" if entry.note else ""))
+        if entry.state in TO_RUN:
+            print(display(entry.command))
+    todo = sum(e.state in TO_RUN for e in planned)
+    print(f"# {len(planned)} runs: {state_counts(planned)}"
+          + (f" (a Slurm array of {todo})" if args.executor == "slurm" and todo else ""))
 
 
 def main(argv=None):
@@ -610,68 +1181,73 @@ def main(argv=None):
         args = parse(argv)
         runs, not_run = expand(args)
         check_scripts(runs)
-        check_extra(args.extra, runs)
-        planned = plan(runs)
+        check_extra(args.extra, runs, args.checkpoint_frequency, args.sweep_options)
+        planned = plan(runs, args, dry_run=args.dry_run)
     except UsageError as e:
-        sys.exit(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
     if not_run:
         print(f"# not run: {not_run}")
-    todo = [(run, how) for run, how in planned if how in ("resume", "rerun", "fresh")]
-    already = [run for run, how in planned if how == "done"]
-    elsewhere = [(run, how) for run, how in planned if how not in ("done", "resume", "rerun", "fresh")]
     if args.dry_run:
-        for run, how in planned:
-            if how == "done":
-                print(f"# done: {RUNS / run.name} (final score {read_final(RUNS / run.name)['final_score']:.1f})")
-            elif how in ("resume", "rerun", "fresh"):
-                note = {"resume": "# resume", "fresh": "# new",
-                        "rerun": f"# rerun, moving the failed {RUNS / run.name} to {failed_name(RUNS / run.name)}"}
-                print(f"{note[how]}: {run.name}\n{display(run.command(args.checkpoint_frequency, args.extra, how))}")
-            else:
-                print(f"# {how}: {run.name}")
-        print(f"# {len(runs)} runs: {len(already)} done, {len(todo)} to run, {len(elsewhere)} queued or running "
-              f"elsewhere" + (f" (a Slurm array of {len(todo)})" if args.executor == "slurm" and todo else ""))
+        print_dry_run(planned, args)
         return
-    for run, how in elsewhere:
-        print(f"left alone: {run.name} ({how})")
+    todo = [e for e in planned if e.state in TO_RUN]
+    for entry in planned:
+        if entry.state not in TO_RUN + ("done",):
+            state = "failed 3 times" if entry.state == "failed" else entry.state
+            print(f"left alone: {entry.run.name} ({state}: {entry.note})")
     LOGS.mkdir(parents=True, exist_ok=True)
     try:
         executor = make_executor(args) if todo else None
     except UsageError as e:
         sys.exit(f"error: {e}")
-    progress = Progress(len(todo))
+    progress = Progress(len(todo), args.status_every)
     # a SIGTERM to the sweep (a batch system, `timeout`) stops it as Ctrl-C does: runs keep their checkpoints
-    signal.signal(signal.SIGTERM, interrupt)
-    not_started = []
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    not_started, disk_full = [], None
     try:
         if todo:
             execute = execute_local if args.executor == "local" else execute_slurm
-            not_started = execute(args, executor, todo, progress)
+            not_started, disk_full = execute(args, executor, todo, progress)
     except KeyboardInterrupt:  # a second Ctrl-C while the runs write their checkpoints
         sys.exit("interrupted again: the stopped runs finish writing their checkpoints on their own")
     finally:
         progress.close()
-    summarize(runs, already, elsewhere, progress.results, not_started)
-    if any(status == "failed" for _, status in progress.results.values()):
+        signal.signal(signal.SIGTERM, previous)
+    summarize(planned, progress.results, not_started, disk_full)
+    results = progress.results.values()
+    if any(status == "failed" and d.get("kind") != "disk full" for _, status, d in results):
         sys.exit(1)
-    if not_started or any(status == "stopped" for _, status in progress.results.values()):
+    if disk_full is not None:
+        sys.exit(EXIT_DISK_FULL)
+    if not_started or any(status == "stopped" for _, status, _ in results):
         sys.exit(EXIT_REQUEUE)
 
 
-def summarize(runs, already, elsewhere, results, not_started):
-    done = [n for n, (_, s) in results.items() if s == "done"]
-    resumed = [n for n, (how, s) in results.items() if s == "done" and how == "resume"]
-    rerun = [n for n, (how, s) in results.items() if s == "done" and how == "rerun"]
-    failed = [n for n, (_, s) in results.items() if s == "failed"]
-    stopped = [n for n, (_, s) in results.items() if s == "stopped"]
-    print(f"sweep: {len(runs)} runs: {len(done)} done ({len(resumed)} resumed, {len(rerun)} rerun after a failure), "
-          f"{len(already)} already done, {len(failed)} failed, {len(stopped) + len(not_started)} stopped or not "
-          f"started, {len(elsewhere)} queued or running elsewhere")
-    for name in failed:
-        print(f"failed: {name}, the end of {LOGS / (name + '.log')}:")
+def summarize(planned, results, not_started, disk_full):
+    """One line that counts every run by its state, then the end of each failed run's log."""
+    done = [n for n, (_, s, _) in results.items() if s == "done"]
+    how = {n: h for n, (h, s, _) in results.items() if s == "done"}
+    failed = [n for n, (_, s, d) in results.items() if s == "failed" and d.get("kind") not in ("diverged", "disk full")]
+    diverged = [n for n, (_, s, d) in results.items() if s == "failed" and d.get("kind") == "diverged"]
+    full = [n for n, (_, s, d) in results.items() if s == "failed" and d.get("kind") == "disk full"]
+    stopped = [n for n, (_, s, _) in results.items() if s == "stopped"]
+    left = {s: sum(e.state == s for e in planned) for s in ("done", "mismatched", "diverged", "failed", "running")}
+    print(f"sweep: {len(planned)} runs: {len(done)} done now ({sum(h == 'extend' for h in how.values())} extended, "
+          f"{sum(h == 'resume' for h in how.values())} resumed, {sum(h == 'rerun' for h in how.values())} rerun), "
+          f"{left['done']} already done, {len(failed)} failed, {len(diverged)} diverged, {len(full)} out of disk "
+          f"space, {len(stopped) + len(not_started)} stopped or not started; left alone: {left['mismatched']} "
+          f"mismatched, {left['diverged']} diverged before, {left['failed']} failed {MAX_FAILURES} times, "
+          f"{left['running']} running elsewhere")
+    for name in failed + diverged + full:
+        kind = results[name][2].get("kind")
+        print(f"{kind if kind in ('diverged', 'disk full') else 'failed'}: {name} ({describe(results[name][2])}), "
+              f"the end of {LOGS / (name + '.log')}:")
         for line in log_tail(LOGS / f"{name}.log"):
             print(f"    {line}")
-    if stopped or not_started:
+    if disk_full is not None:
+        print(f"disk full: {disk_full}; free some space and rerun the same command")
+    elif stopped or not_started:
         print("rerun the same command to resume the stopped runs and start the others")
 
 

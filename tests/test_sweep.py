@@ -1,6 +1,10 @@
-"""scripts/sweep.py: the paper's grids expand to the right runs, a rerun skips / resumes / reruns by each run's folder,
-a failed run stops no other, Ctrl-C leaves checkpoints, and the Slurm path writes the job array it should and
-requeues a preempted run that then resumes (with fake sbatch / sacct / scontrol / srun on PATH). Every wait has a deadline."""
+"""scripts/sweep.py: the paper's grids expand to the right runs; each existing run folder is compared with the
+planned command (done / extend / resume / mismatched, FREE_ON_RESUME flags no mismatch); the extra flags after --
+are checked against every script before anything starts; the failure policy (a diverged run is left alone, a
+run that keeps failing is given up after 3 attempts, a full disk stops the launches); the [status] lines of
+running runs show; a failed run stops no other, Ctrl-C leaves checkpoints, and the Slurm path writes the job
+array it should, requeues a preempted run that then resumes, and refuses to go on when sacct fails (with fake
+sbatch / sacct / scontrol / srun on PATH). Every wait has a deadline."""
 import json
 import os
 import pickle
@@ -9,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -59,11 +64,6 @@ def wait_until(condition, what, timeout=120, proc=None, poll=0.05):
                 proc.wait()
             pytest.fail(f"no {what} after {timeout} s")
         time.sleep(poll)
-
-
-def test_wait_until_fails_at_its_deadline():
-    with pytest.raises(pytest.fail.Exception, match="no thing that never happens after 0.2 s"):
-        wait_until(lambda: False, "thing that never happens", timeout=0.2)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -192,7 +192,7 @@ def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible
     sweep.LOGS.mkdir(parents=True)
     show = [sys.executable, "-c", "import os; print('seen:', os.environ.get('CUDA_VISIBLE_DEVICES'))"]
     job = sweep.RunJob("x", show, tmp_path, sweep.LOGS / "x.log", sweep.job_env(args))
-    with pytest.raises(Exception, match="without writing final.json"):  # the command is no training script
+    with pytest.raises(Exception, match="crashed, exit 0"):  # the command is no training script: no final.json
         sweep.submit_local(sweep.make_executor(args), job).result()
     assert f"seen: {visible}" in (sweep.LOGS / "x.log").read_text()
 
@@ -200,6 +200,347 @@ def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible
 def test_slurm_time_limits_read_as_minutes():
     assert [sweep.parse_time(t) for t in ("90", "1:30", "12:00:00", "2-00", "1-01:30", "1-00:00:59")] == \
         [90, 1, 720, 2880, 1530, 1440]
+
+
+def test_wait_until_fails_at_its_deadline():
+    with pytest.raises(pytest.fail.Exception, match="no thing that never happens after 0.2 s"):
+        wait_until(lambda: False, "thing that never happens", timeout=0.2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# extra flags after --: checked against every script of the grid before anything starts
+
+
+def sweep_main(argv, capsys):
+    """sweep.main in this process: (exit code, stdout, stderr)."""
+    try:
+        sweep.main([str(a) for a in argv])
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("argv, message", [
+    # the issue's example: without this check every run started, and each died of tyro's "Unrecognized options"
+    (["--table", "1", "--", "--total-timesteps", "3000", "--dry-run"],
+     "--dry-run after --: aeq_sac.py has no such flag (a flag of the sweep: put it before --)"),
+    # Table 1 mixes the scripts: a TD3 flag stops it, naming the script that lacks it
+    (["--table", "1", "--", "--policy-noise", "0.3"], "--policy-noise after --: aeq_sac.py has no such flag"),
+    (["--table", "1", "--", "--alpha=0.1"], "--alpha after --: aeq_td3.py has no such flag"),
+    (["--table", "2", "--", "--total-timesteps", "abc"],
+     "the flags after -- do not parse for aeq_sac.py (AEQ-SAC): Error parsing --total-timesteps"),
+    (["--table", "3", "--", "--q-target", "max"], "is set by the variant"),  # exit 1: the grid's own flag
+])
+def test_a_bad_extra_flag_stops_the_sweep_before_any_run_starts(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = sweep_main(argv, capsys)  # not a dry run: nothing may start
+    assert code == (1 if "variant" in message else 2) and message in err, (code, out, err)
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert out == "" and not (tmp_path / "runs").exists()
+
+
+def test_extra_flags_every_script_takes_pass(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = sweep_main(["--table", "1", "--seeds", "1", "--dry-run", "--", "--total-timesteps", "3000",
+                                 "--save-model", "--track-indices", "0", "5"], capsys)
+    assert code == 0 and "# 20 runs: 0 done, 0 to extend, 0 to resume, 20 new," in out, err
+    assert "--total-timesteps 3000 --save-model --track-indices 0 5" in out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# each run's state from its folder, compared with the planned command (hand-written folders, in this process)
+
+TD3_ARGS = ["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "TD3", "--seeds", "1"]
+NAME = "Hopper-v5__TD3__1"
+
+
+def parsed(argv):
+    args = sweep.parse([str(a) for a in argv])
+    runs, _ = sweep.expand(args)
+    return args, runs
+
+
+def plan_of(argv, dry_run=True):
+    args, runs = parsed(argv)
+    return {e.run.name: e for e in sweep.plan(runs, args, dry_run=dry_run)}
+
+
+def write_folder(argv, final=None, checkpoint=None, **changes):
+    """runs/NAME as the run planned by argv would have left it, with `changes` to its args.json: final.json at
+    step `final`, checkpoint.pt (a dict with global_step, as the scripts write) at step `checkpoint`."""
+    import torch
+
+    args, runs = parsed(argv)
+    run = runs[0]
+    saved = {**sweep.planned_args([run], args.checkpoint_frequency, args.extra)[run.name], "resume": None, **changes}
+    folder = sweep.RUNS / run.name
+    folder.mkdir(parents=True)
+    (folder / "args.json").write_text(json.dumps({"script": Path(run.script).stem, "args": saved}))
+    (folder / "evaluations.csv").write_text("global_step,return_mean,return_std,length_mean\n100,1.0,0.0,10\n")
+    if final is not None:
+        (folder / "final.json").write_text(json.dumps({"final_score": 12.5, "global_step": final, "wall_time_s": 1}))
+    if checkpoint is not None:
+        torch.save({"script": Path(run.script).stem, "global_step": checkpoint, "args": saved}, folder / "checkpoint.pt")
+    return folder
+
+
+def test_a_finished_run_with_the_planned_flags_is_done(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--", "--total-timesteps", "400"], final=400, checkpoint=400)
+    entry = plan_of([*TD3_ARGS, "--", "--total-timesteps", "400"])[NAME]
+    assert (entry.state, entry.note) == ("done", "final score 12.5 at step 400")
+
+
+def test_a_larger_budget_extends_a_finished_run_through_resume(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--", "--total-timesteps", "200"], final=200, checkpoint=200)
+    entry = plan_of([*TD3_ARGS, "--", "--total-timesteps", "400"])[NAME]
+    assert (entry.state, entry.note, entry.total) == ("extend", "from 200 to 400 steps", 400)
+    assert entry.command[-4:] == ["--total-timesteps", "400", "--resume", f"runs/{NAME}"]
+
+
+def test_the_scripts_default_budget_is_given_explicitly_on_resume(tmp_path, monkeypatch):
+    """A run made with -- --total-timesteps 100000, swept again without it: the plan is the script's default
+    (2M steps), which --resume would not apply if the command left the flag out (absent flags keep the run's)."""
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--", "--total-timesteps", "100000"], final=100000, checkpoint=100000)
+    entry = plan_of(TD3_ARGS)[NAME]
+    assert (entry.state, entry.note) == ("extend", "from 100000 to 2000000 steps")
+    assert entry.command[-4:] == ["--total-timesteps", "2000000", "--resume", f"runs/{NAME}"]
+
+
+def test_an_unfinished_run_resumes_at_its_checkpoints_step(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--", "--total-timesteps", "400"], checkpoint=300)
+    entry = plan_of([*TD3_ARGS, "--", "--total-timesteps", "400"])[NAME]
+    assert (entry.state, entry.note) == ("resume", "at step 300 of 400")
+
+
+@pytest.mark.parametrize("run_flags, sweep_flags, named", [
+    (["--", "--num-q", "3"], [], "--num-q 3 in the run, 2 planned"),  # a TD3 run folder with 3 critics
+    # the issue's example: a run without the bias measurement, swept with it
+    ([], ["--", "--bias-eval-frequency", "50000"], "--bias-eval-frequency 0 in the run, 50000 planned"),
+    (["--", "--total-timesteps", "400"], ["--", "--total-timesteps", "200"],
+     "--total-timesteps 400 in the run, 200 planned (a run's budget only grows)"),
+])
+def test_a_run_with_other_flags_is_mismatched_and_left_alone(tmp_path, monkeypatch, capsys, run_flags, sweep_flags,
+                                                            named):
+    monkeypatch.chdir(tmp_path)
+    argv = [*TD3_ARGS, *sweep_flags]
+    folder = write_folder([*TD3_ARGS, *run_flags], final=400, checkpoint=400)
+    entry = plan_of(argv)[NAME]
+    assert entry.state == "mismatched" and named in entry.note and "--rerun-mismatched" in entry.note, entry.note
+    code, out, _ = sweep_main(argv, capsys)  # for real: it starts nothing, and says why
+    assert code == 0 and f"left alone: {NAME} (mismatched: {named}" in out
+    assert "0 done now" in out and "left alone: 1 mismatched" in out
+    assert not (sweep.LOGS / f"{NAME}.log").exists() and folder.exists()
+
+    entry = plan_of([*argv[:len(TD3_ARGS)], "--rerun-mismatched", *argv[len(TD3_ARGS):]])[NAME]
+    assert entry.state == "rerun" and entry.move_to == Path(f"runs/{NAME}.mismatched-1")
+    sweep.prepare(entry)  # what the sweep does just before it starts the run again
+    assert not folder.exists() and Path(f"runs/{NAME}.mismatched-1/args.json").exists()
+
+
+def test_a_changed_checkpoint_frequency_is_no_mismatch(tmp_path, monkeypatch):
+    """--checkpoint-frequency is one of FREE_ON_RESUME: the run resumes with the sweep's value (the scripts
+    accept it on --resume; this checks the sweep's plan, not the script)."""
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--checkpoint-frequency", "50", "--", "--total-timesteps", "400"], checkpoint=100)
+    entry = plan_of([*TD3_ARGS, "--checkpoint-frequency", "100", "--", "--total-timesteps", "400"])[NAME]
+    assert (entry.state, entry.note) == ("resume", "at step 100 of 400, with --checkpoint-frequency 100 (was 50)")
+    assert "--checkpoint-frequency" in entry.command
+    assert entry.command[entry.command.index("--checkpoint-frequency") + 1] == "100"
+    assert entry.command[-2:] == ["--resume", f"runs/{NAME}"]
+
+
+@pytest.mark.parametrize("field, value", [("save_model", True), ("track", True), ("wandb_project_name", "other"),
+                                          ("wandb_entity", "team"), ("checkpoint_frequency", 7)])
+def test_the_flags_free_on_resume_never_mismatch(tmp_path, monkeypatch, field, value):
+    assert field in sweep.FREE_ON_RESUME
+    monkeypatch.chdir(tmp_path)
+    write_folder(TD3_ARGS, final=2_000_000, checkpoint=2_000_000, **{field: value})
+    assert plan_of(TD3_ARGS)[NAME].state == "done"
+
+
+def test_tuples_read_back_from_json_as_lists_match(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = [*TD3_ARGS, "--", "--track-indices", "0", "5"]
+    folder = write_folder(argv, final=2_000_000, checkpoint=2_000_000)
+    assert json.loads((folder / "args.json").read_text())["args"]["track_indices"] == [0, 5]
+    assert plan_of(argv)[NAME].state == "done"
+    assert "--track-indices 0 5 in the run, (none) planned" in plan_of(TD3_ARGS)[NAME].note
+
+
+def test_a_finished_run_without_a_checkpoint_cannot_be_extended(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_folder([*TD3_ARGS, "--", "--total-timesteps", "200"], final=200)
+    entry = plan_of([*TD3_ARGS, "--", "--total-timesteps", "400"])[NAME]
+    assert entry.state == "mismatched" and "no checkpoint.pt to extend it from" in entry.note
+
+
+def test_a_folder_without_args_json_is_no_run_to_trust(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    folder = write_folder(TD3_ARGS, checkpoint=100)
+    (folder / "args.json").unlink()
+    entry = plan_of(TD3_ARGS)[NAME]
+    assert entry.state == "mismatched" and "no readable args.json" in entry.note
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the failure policy
+
+
+@pytest.mark.parametrize("code, message, kind", [
+    (0, "final score (mean of the last 2 evaluations): 3.00", "done"),
+    (0, "no final.json", "crashed"),
+    (65, "error: training diverged by step 150: a critic or actor loss is NaN or inf", "diverged"),
+    (1, "error: training diverged by step 150: a critic or actor loss is NaN or inf", "diverged"),  # before exit 65
+    (74, "error: cannot write runs/x/checkpoint.pt: no space left on device", "disk full"),
+    (1, "OSError: [Errno 28] No space left on device", "disk full"),  # before exit 74: a traceback
+    (75, "preempted (SIGTERM) after step 300: checkpoint written", "stopped"),
+    (143, "terminated (SIGTERM) after step 30, no checkpoint", "terminated"),
+    (130, "interrupted: the logs and evaluations.csv written so far are kept", "interrupted"),
+    (-9, "killed by SIGKILL", "killed"),
+    (1, "error: --seed must lie in [0, 4294967195], got -1", "refused"),
+    (1, "RuntimeError: CUDA error: an illegal memory access was encountered", "crashed"),
+])
+def test_each_exit_of_a_script_is_classified(code, message, kind):
+    assert sweep.classify(code, message, finished=message.startswith("final score")) == kind
+
+
+def write_history(name, *entries, open_attempt=None):
+    sweep.LOGS.mkdir(parents=True, exist_ok=True)
+    history = [{"kind": kind, "exit": 1, "start_step": start, "end_step": end, "message": f"error: {kind} here"}
+               for kind, start, end in entries]
+    sweep.attempts_path(name).write_text(json.dumps({"open": open_attempt, "history": history}))
+
+
+def test_a_run_failing_without_progress_is_left_alone_after_three_attempts(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_folder(TD3_ARGS, checkpoint=100)
+    write_history(NAME, ("crashed", 100, 100), ("killed", 100, 100))
+    entry = plan_of(TD3_ARGS)[NAME]
+    assert entry.state == "resume" and "(failed 2 times without progress" in entry.note
+
+    # progress (an attempt that got past its start step) ends a streak; a full disk neither counts nor ends one
+    write_history(NAME, ("crashed", 0, 0), ("crashed", 0, 0), ("crashed", 0, 100), ("refused", 100, 100),
+                  ("disk full", 100, 100), ("crashed", 100, 100))
+    assert plan_of(TD3_ARGS)[NAME].state == "resume"
+
+    write_history(NAME, ("crashed", 100, 100), ("refused", 100, 100), ("disk full", 100, 100), ("crashed", 100, 100))
+    entry = plan_of(TD3_ARGS)[NAME]
+    assert entry.state == "failed" and entry.note.startswith("failed 3 times, the last: crashed (exit 1)")
+    assert "--rerun-failed" in entry.note
+
+    entry = plan_of([*TD3_ARGS, "--rerun-failed"])[NAME]
+    assert entry.state == "rerun" and entry.move_to == Path(f"runs/{NAME}.failed-1") and entry.reset
+    sweep.prepare(entry)
+    assert not (sweep.RUNS / NAME).exists() and plan_of(TD3_ARGS)[NAME].state == "new"  # its record starts over
+
+
+def test_a_finished_run_is_done_whatever_its_record_says(tmp_path, monkeypatch):
+    """Resumed by hand after it diverged, say: the folder says done."""
+    monkeypatch.chdir(tmp_path)
+    write_folder(TD3_ARGS, final=2_000_000, checkpoint=2_000_000)
+    write_history(NAME, ("diverged", 100, 100))
+    assert plan_of(TD3_ARGS)[NAME].state == "done"
+    (sweep.RUNS / NAME / "final.json").unlink()
+    assert plan_of(TD3_ARGS)[NAME].state == "diverged"
+
+
+def test_an_attempt_that_never_reported_counts_as_a_failure(tmp_path, monkeypatch):
+    """Its job or sweep was killed (SIGKILL, a node lost) before the attempt could be recorded."""
+    monkeypatch.chdir(tmp_path)
+    write_folder(TD3_ARGS, checkpoint=100)
+    write_history(NAME, ("crashed", 100, 100), ("crashed", 100, 100), open_attempt={"start_step": 100})
+    entry = plan_of(TD3_ARGS)[NAME]
+    assert entry.state == "failed" and "lost" in entry.note
+    assert json.loads(sweep.attempts_path(NAME).read_text())["open"] is not None  # a dry run writes nothing
+    plan_of(TD3_ARGS, dry_run=False)
+    record = json.loads(sweep.attempts_path(NAME).read_text())
+    assert record["open"] is None and record["history"][-1]["kind"] == "lost"
+
+
+def test_a_diverged_run_is_not_retried_by_later_sweeps(tmp_path, monkeypatch, capsys):
+    """A real tiny run with a learning rate that makes its losses NaN by step 100, after its checkpoint there:
+    the next sweep would resume it (and it would diverge again) at every call."""
+    monkeypatch.chdir(tmp_path)
+    args = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA, "--learning-rate", "1e30"]
+    code, out, err = sweep_main(args, capsys)
+    assert code == 1, out + err
+    assert "diverged Hopper-v5__TD3__1  diverged at step 100: later sweeps leave it alone" in out
+    assert "1 diverged, 0 out of disk space" in out
+    assert (tmp_path / "runs" / "Hopper-v5__TD3__1" / "checkpoint.pt").exists()  # resumable, but not resumed
+
+    code, again, err = sweep_main(args, capsys)
+    assert code == 0, again + err
+    assert ("left alone: Hopper-v5__TD3__1 (diverged: diverged at step 100; left alone (--rerun-failed starts it "
+            "again from step 0))") in again
+    assert "0 done now" in again and "1 diverged before" in again
+    log = (tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    assert log.count("=== exit") == 1  # started once
+
+    entry = plan_of([*TINY_SWEEP, "--seeds", "1", "--rerun-failed", "--", *TINY_EXTRA, "--learning-rate", "1e30"])
+    assert entry["Hopper-v5__TD3__1"].note == ("--rerun-failed after it diverged at step 100, moving "
+                                               "runs/Hopper-v5__TD3__1 to runs/Hopper-v5__TD3__1.failed-1")
+
+
+def test_a_full_disk_stops_the_launches_of_that_call(tmp_path, monkeypatch, capsys):
+    """The first run reports a full disk (a stand-in script): the other two are not started; the summary says so
+    and the sweep exits 74; the run is no failure of its own (a later call retries it)."""
+    monkeypatch.chdir(tmp_path)
+    full = [sys.executable, "-c", "import sys; print('error: cannot write checkpoint.pt: no space left on device');"
+                                  " sys.exit(74)"]
+    monkeypatch.setattr(sweep, "make_job", lambda entry, args, env: sweep.RunJob(
+        entry.run.name, full, Path.cwd(), sweep.LOGS / f"{entry.run.name}.log", env, entry.total))
+    code, out, err = sweep_main([*TINY_SWEEP, "--seeds", "1", "2", "3"], capsys)
+    assert code == sweep.EXIT_DISK_FULL, out + err
+    assert "disk full (error: cannot write checkpoint.pt: no space left on device): not starting the 2 remaining" in out
+    assert "0 failed, 0 diverged, 1 out of disk space, 2 stopped or not started" in out
+    assert [p.name for p in sweep.LOGS.glob("*.log")] == ["Hopper-v5__TD3__1.log"]
+    assert json.loads(sweep.attempts_path("Hopper-v5__TD3__1").read_text())["history"][-1]["kind"] == "disk full"
+    assert plan_of([*TINY_SWEEP, "--seeds", "1"])["Hopper-v5__TD3__1"].state == "new"  # retried by the next call
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the [status] lines of long runs
+
+STATUS = "[status] step 12000/50000 (24%)  38.2 steps/s  ETA 0:16:35  last eval 1234.5 at step 10000"
+
+
+def test_the_last_status_line_of_a_log_is_read(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sweep.LOGS.mkdir(parents=True)
+    log = sweep.LOGS / "x.log"
+    log.write_text("=== 2025-01-01 on host, fresh, ...\n[status] step 5000/50000 (10%)  40.0 steps/s  ETA 0:18:45  "
+                   "last eval -\nsome warning\n" + STATUS + "\n" + "x" * 70000 + "\n")
+    assert sweep.run_status("x") is None  # the last 64 kB only: a huge log is not read whole
+    log.write_text("[status] step 5000/50000 (10%)  40.0 steps/s  ETA 0:18:45  last eval -\n")
+    assert sweep.run_status("x") == "step 5000/50000 (10%), 40.0 steps/s, ETA 0:18:45, last eval -"
+    with open(log, "a") as f:
+        f.write("a warning\n" + STATUS + "\n")
+    assert sweep.run_status("x") == ("step 12000/50000 (24%), 38.2 steps/s, ETA 0:16:35, last eval 1234.5 at step "
+                                     "10000")
+    assert sweep.run_status("x", now=time.time() + 600).endswith("(10 min ago)")
+    assert sweep.run_status("missing") is None
+
+
+def test_the_sweep_prints_every_running_runs_status(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    sweep.LOGS.mkdir(parents=True)
+    (sweep.LOGS / "a.log").write_text(STATUS + "\n")
+    progress = sweep.Progress(2, status_every=3600)
+    progress.status(["a", "b"])  # not due yet
+    assert capsys.readouterr().out == ""
+    progress.status(["a", "b"], force=True)
+    progress.close()
+    out = capsys.readouterr().out
+    assert "status   a  step 12000/50000 (24%), 38.2 steps/s, ETA 0:16:35, last eval 1234.5 at step 10000" in out
+    assert "status   b  no [status] line in its log yet" in out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -210,45 +551,62 @@ def read_final(run_dir):
     return json.loads((run_dir / "final.json").read_text())
 
 
-def test_a_rerun_skips_done_runs_resumes_unfinished_ones_reruns_failed_ones(tmp_path):
+SCRIPT_FILES = {"args.json", "checkpoint.pt", "evaluations.csv", "final.json"}
+
+
+def test_a_rerun_skips_done_runs_extends_finished_ones_and_reruns_failed_ones(tmp_path, monkeypatch, capsys):
+    """Tiny real runs, the sweep in this process (its runs are processes of their own, as always)."""
+    monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
     # seed -1 fails (the script refuses it) before it makes a folder
     first = [*TINY_SWEEP, "--seeds", "1", "2", "-1", "--jobs", "2", "--", *TINY_EXTRA]
-    proc = run_sweep(first, tmp_path)
+    code, out, err = sweep_main(first, capsys)
     # a failed run stops no other, and the summary shows the end of its log
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "2 done" in proc.stdout and "1 failed" in proc.stdout
+    assert code == 1, out + err
+    assert "2 done now" in out and "1 failed" in out
     score = read_final(runs / "Hopper-v5__TD3__1")["final_score"]
-    assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in proc.stdout
-    assert "failed: Hopper-v5__TD3__-1" in proc.stdout and "    error: --seed must lie in" in proc.stdout
+    assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in out
+    assert "failed   Hopper-v5__TD3__-1  refused (exit 1): error: --seed must lie in" in out
+    assert "failed: Hopper-v5__TD3__-1" in out and "    error: --seed must lie in" in out
     log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
     assert "fresh, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
+    for seed in (1, 2):  # the sweep's records are in runs/sweep, never in the run folders
+        assert {p.name for p in (runs / f"Hopper-v5__TD3__{seed}").iterdir() if "tfevents" not in p.name} \
+            == SCRIPT_FILES
+    record = json.loads((runs / "sweep" / "Hopper-v5__TD3__-1.attempts.json").read_text())
+    assert [e["kind"] for e in record["history"]] == ["refused"]
 
-    # seed 1 unfinished (its checkpoint, no final.json); seed 2 failed before its first checkpoint (a folder
-    # with logs only)
-    (runs / "Hopper-v5__TD3__1" / "final.json").unlink()
+    # seed 1 finished at 200 steps and the sweep now plans 400: extended through --resume; seed 2 failed
+    # before its first checkpoint (a folder with logs only): rerun
     for name in ("final.json", "checkpoint.pt"):
         (runs / "Hopper-v5__TD3__2" / name).unlink()
     failed_files = sorted(p.name for p in (runs / "Hopper-v5__TD3__2").iterdir())
 
-    again = [*TINY_SWEEP, "--seeds", "1", "2", "--jobs", "2", "--", *TINY_EXTRA, "--total-timesteps", "300"]
-    dry = run_sweep(again, tmp_path, dry_run=True)
-    assert "# resume: Hopper-v5__TD3__1" in dry.stdout and "--resume runs/Hopper-v5__TD3__1" in dry.stdout
-    assert "# rerun, moving the failed runs/Hopper-v5__TD3__2 to runs/Hopper-v5__TD3__2.failed-1" in dry.stdout
+    again = [*TINY_SWEEP, "--seeds", "1", "2", "--jobs", "2", "--", *TINY_EXTRA, "--total-timesteps", "400"]
+    lines = sweep_main(["--dry-run", *again], capsys)[1].splitlines()
+    extend = lines.index("# extend: Hopper-v5__TD3__1: from 200 to 400 steps")
+    assert lines[extend + 1].endswith("--total-timesteps 400 --resume runs/Hopper-v5__TD3__1")
+    assert ("# rerun: Hopper-v5__TD3__2: moving the failed runs/Hopper-v5__TD3__2 to runs/Hopper-v5__TD3__2.failed-1"
+            in lines)
+    assert ("# 2 runs: 0 done, 1 to extend, 0 to resume, 0 new, 1 to rerun, 0 mismatched, 0 diverged, "
+            "0 failed 3 times, 0 running elsewhere") in lines
     assert not (runs / "Hopper-v5__TD3__2.failed-1").exists()  # a dry run changes nothing
 
-    proc = run_sweep(again, tmp_path)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "2 done (1 resumed, 1 rerun after a failure), 0 already done, 0 failed" in proc.stdout
-    assert "(resumed)" in next(line for line in proc.stdout.splitlines() if "Hopper-v5__TD3__1" in line)
-    assert read_final(runs / "Hopper-v5__TD3__1")["global_step"] == 300  # continued to the grown budget
-    assert read_final(runs / "Hopper-v5__TD3__2")["global_step"] == 300
+    code, out, err = sweep_main(again, capsys)
+    assert code == 0, out + err
+    assert "2 done now (1 extended, 0 resumed, 1 rerun), 0 already done, 0 failed" in out
+    assert "(extended)" in next(line for line in out.splitlines() if "done     Hopper-v5__TD3__1" in line)
+    for seed in (1, 2):  # the extended run ends at the grown budget
+        assert read_final(runs / f"Hopper-v5__TD3__{seed}")["global_step"] == 400
     assert sorted(p.name for p in (runs / "Hopper-v5__TD3__2.failed-1").iterdir()) == failed_files  # kept
-    assert "--resume runs/Hopper-v5__TD3__1" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    assert ", extend, " in log and "--total-timesteps 400 --resume runs/Hopper-v5__TD3__1" in log
+    rows = (runs / "Hopper-v5__TD3__1" / "evaluations.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["100", "200", "300", "400"]  # continued, not restarted
 
     mtimes = [(runs / f"Hopper-v5__TD3__{seed}" / "final.json").stat().st_mtime for seed in (1, 2)]
-    proc = run_sweep(again, tmp_path)
-    assert proc.returncode == 0 and "0 done (0 resumed, 0 rerun after a failure), 2 already done" in proc.stdout
+    code, out, _ = sweep_main(again, capsys)
+    assert code == 0 and "0 done now (0 extended, 0 resumed, 0 rerun), 2 already done" in out
     assert [(runs / f"Hopper-v5__TD3__{seed}" / "final.json").stat().st_mtime for seed in (1, 2)] == mtimes
 
 
@@ -266,14 +624,22 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     assert "stopped  Hopper-v5__TD3__1" in out and "Traceback" not in err
     assert not (runs / "Hopper-v5__TD3__1" / "final.json").exists()
     assert f"=== exit {sweep.EXIT_REQUEUE}" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
+    record = json.loads((runs / "sweep" / "Hopper-v5__TD3__1.attempts.json").read_text())
+    assert record["history"][-1]["kind"] == "stopped" and record["history"][-1]["end_step"] > 0
 
+    import torch
+    step = torch.load(runs / "Hopper-v5__TD3__1" / "checkpoint.pt", weights_only=True)["global_step"]
+    assert 100 <= step < 100_000 and record["history"][-1]["end_step"] == step
     dry = run_sweep(args, tmp_path, dry_run=True)
-    assert "# resume: Hopper-v5__TD3__1" in dry.stdout
+    lines = dry.stdout.splitlines()
+    resume = lines.index(f"# resume: Hopper-v5__TD3__1: at step {step} of 100000")
+    assert lines[resume + 1].endswith("--resume runs/Hopper-v5__TD3__1")
 
 
-def test_a_run_another_sweep_is_running_is_left_alone(tmp_path):
+def test_a_run_another_sweep_is_running_is_left_alone_and_its_status_shows(tmp_path):
     logs = tmp_path / "runs" / "sweep"
     logs.mkdir(parents=True)
+    (logs / "Hopper-v5__TD3__1.log").write_text(f"=== ... fresh ...\n{STATUS}\n")
     # a live process that looks like a local job's controller; a pid above any pid_max (no such process);
     # a live process that is no controller (the job's pid, reused)
     controller = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "submitit.local._local"])
@@ -285,8 +651,10 @@ def test_a_run_another_sweep_is_running_is_left_alone(tmp_path):
     finally:
         controller.kill()
         controller.wait()
-    assert f"# running in another sweep on this machine (pid {controller.pid}): Hopper-v5__TD3__1" in proc.stdout
+    assert (f"# running: Hopper-v5__TD3__1: in another sweep on this machine (pid {controller.pid}): step 12000/50000 "
+            "(24%), 38.2 steps/s, ETA 0:16:35, last eval 1234.5 at step 10000") in proc.stdout
     assert "# new: Hopper-v5__TD3__2" in proc.stdout and "# new: Hopper-v5__TD3__3" in proc.stdout
+    assert "2 new, 0 to rerun, 0 mismatched, 0 diverged, 0 failed 3 times, 1 running elsewhere" in proc.stdout
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -298,6 +666,10 @@ cp "$1" "$FAKE_SLURM/job$n.sh"
 echo "Submitted batch job $((1234 + n))"
 """
 FAKE_SACCT = """#!/bin/bash
+if [ -e "$FAKE_SLURM/sacct_fails" ]; then
+    echo "sacct: error: Slurm accounting storage is disabled" >&2
+    exit 1
+fi
 echo "JobID|State|NodeList"
 cat "$FAKE_SLURM/states" 2>/dev/null
 exit 0
@@ -326,7 +698,8 @@ SLURM_ARGS = ["--executor", "slurm", "--partition", "gpu", "--time", "4:00:00", 
               "--array-parallelism", "2", "--no-wait"]
 
 
-def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, fake_slurm):
+def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, fake_slurm, monkeypatch,
+                                                                     capsys):
     env, record = fake_slurm
     proc = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--cpus-per-run", "3", "--",
                       *TINY_EXTRA], tmp_path, env)
@@ -344,19 +717,54 @@ def test_slurm_submits_one_job_array_with_the_resources_and_commands(tmp_path, f
         with open(folder / f"1234_{k}_submitted.pkl", "rb") as f:
             job = pickle.load(f).function
         name = f"Hopper-v5__TD3__{seed}"
-        assert job.name == name and job.env["OMP_NUM_THREADS"] == "3"
+        assert job.name == name and job.env["OMP_NUM_THREADS"] == "3" and job.total == 200
         assert job.command == [sys.executable, str(ROOT / "aeq_td3.py"), "--run-name", name, "--exp-name", "TD3",
                                "--env-id", "Hopper-v5", "--seed", str(seed), "--num-q", "2", "--q-target", "min",
                                "--checkpoint-frequency", "100", *TINY_EXTRA]
 
-    # the same sweep again: queued or running jobs are left alone, a failed one is submitted again
+    # the same sweep again: queued or running jobs are left alone (with the status a running one logged), a
+    # failed one is submitted again
     (record / "states").write_text("1234_0|RUNNING|node1\n1234_1|PENDING|\n1234_2|FAILED|node2\n")
+    (tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log").write_text(STATUS + "\n")
+    monkeypatch.chdir(tmp_path)
+    for key in ("PATH", "FAKE_SLURM"):
+        monkeypatch.setenv(key, env[key])
+    _, dry, _ = sweep_main(["--dry-run", *TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--", *TINY_EXTRA],
+                           capsys)
+    assert ("# running: Hopper-v5__TD3__1: running on Slurm (job 1234_0): step 12000/50000 (24%), 38.2 steps/s, "
+            "ETA 0:16:35") in dry
+    assert "# running: Hopper-v5__TD3__2: pending on Slurm (job 1234_1): no [status] line" in dry
     again = run_sweep([*TINY_SWEEP, "--seeds", "1", "2", "3", *SLURM_ARGS, "--cpus-per-run", "3", "--",
                        *TINY_EXTRA], tmp_path, env)
-    assert "left alone: Hopper-v5__TD3__1 (running on Slurm (job 1234_0))" in again.stdout
-    assert "left alone: Hopper-v5__TD3__2 (pending on Slurm (job 1234_1))" in again.stdout
+    assert "left alone: Hopper-v5__TD3__1 (running: running on Slurm (job 1234_0): step 12000/50000" in again.stdout
+    assert "left alone: Hopper-v5__TD3__2 (running: pending on Slurm (job 1234_1)" in again.stdout
     assert "submitted Slurm job array 1235 (1 runs)" in again.stdout
     assert "--array" not in (record / "job1.sh").read_text()  # one run: a plain job
+
+
+def test_a_failed_sacct_stops_the_sweep(tmp_path, fake_slurm, monkeypatch, capsys):
+    """Without sacct's answer the sweep cannot tell a live job from a finished one: it refuses rather than
+    submit a run that may still be running (two jobs would write one folder)."""
+    env, record = fake_slurm
+    monkeypatch.chdir(tmp_path)
+    for key in ("PATH", "FAKE_SLURM"):
+        monkeypatch.setenv(key, env[key])
+    sweep.LOGS.mkdir(parents=True)
+    (sweep.LOGS / "Hopper-v5__TD3__1.job").write_text(json.dumps({"executor": "slurm", "job_id": "1234_0",
+                                                                 "host": "x"}))
+    (record / "states").write_text("1234_0|RUNNING|node1\n")
+    (record / "sacct_fails").touch()
+    argv = [*TINY_SWEEP, "--seeds", "1", "2", *SLURM_ARGS, "--", *TINY_EXTRA]
+    for dry_run in ([], ["--dry-run"]):
+        code, out, err = sweep_main([*dry_run, *argv], capsys)
+        assert code == 1 and out == "", out + err
+        assert err.startswith("error: sacct failed (exit 1: sacct: error: Slurm accounting storage is disabled): "
+                              "cannot tell whether the Slurm jobs of earlier sweeps still run")
+        assert len(err.strip().splitlines()) == 1
+    assert not list(record.glob("job*.sh")) and not (sweep.LOGS / "submitit").exists()  # nothing submitted
+    (record / "sacct_fails").unlink()
+    code, out, err = sweep_main(["--dry-run", *argv], capsys)
+    assert code == 0 and "# running: Hopper-v5__TD3__1: running on Slurm (job 1234_0)" in out, out + err
 
 
 def test_a_preempted_slurm_job_requeues_and_resumes_and_the_sweep_follows_it(tmp_path, fake_slurm):
@@ -376,23 +784,32 @@ def test_a_preempted_slurm_job_requeues_and_resumes_and_the_sweep_follows_it(tmp
     run_dir = tmp_path / "runs" / "Hopper-v5__TD3__1"
     job = subprocess.Popen(command, cwd=tmp_path, env=task0, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
-    wait_until(lambda: (run_dir / "checkpoint.pt").exists(), "checkpoint at step 100 of 400", proc=job)
-    job.send_signal(signal.SIGUSR2)  # what Slurm sends --signal's seconds before the time limit
-    out, _ = job.communicate(timeout=120)
-    assert "requeue 1234_0" in (record / "scontrol").read_text(), out
-    log = tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log"
-    assert f"=== exit {sweep.EXIT_REQUEUE}" in log.read_text()  # the script wrote its checkpoint on SIGTERM
-    assert not (run_dir / "final.json").exists()
+    try:
+        wait_until(lambda: (run_dir / "checkpoint.pt").exists(), "checkpoint at step 100 of 400", proc=job)
+        job.send_signal(signal.SIGUSR2)  # what Slurm sends --signal's seconds before the time limit
+        out, _ = job.communicate(timeout=120)
+        assert "requeue 1234_0" in (record / "scontrol").read_text(), out
+        log = tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log"
+        assert f"=== exit {sweep.EXIT_REQUEUE}" in log.read_text()  # the script wrote its checkpoint on SIGTERM
+        assert not (run_dir / "final.json").exists()
+        attempts = json.loads((tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.attempts.json").read_text())
+        assert attempts["open"] is None and attempts["history"][-1]["kind"] == "stopped"
 
-    for k in (0, 1):  # the requeued task 0, and task 1
-        ran = subprocess.run(command, cwd=tmp_path, env=dict(task, SLURM_JOB_ID=str(1236 + k),
-                                                           SLURM_ARRAY_TASK_ID=str(k)),
-                             capture_output=True, text=True, timeout=180)
-        assert ran.returncode == 0, ran.stdout + ran.stderr
-    assert "resume, OMP_NUM_THREADS=1" in log.read_text() and "--resume runs/Hopper-v5__TD3__1" in log.read_text()
-    assert read_final(run_dir)["global_step"] == 400
-    out, err = follower.communicate(timeout=120)
+        for k in (0, 1):  # the requeued task 0, and task 1
+            ran = subprocess.run(command, cwd=tmp_path, env=dict(task, SLURM_JOB_ID=str(1236 + k),
+                                                               SLURM_ARRAY_TASK_ID=str(k)),
+                                 capture_output=True, text=True, timeout=180)
+            assert ran.returncode == 0, ran.stdout + ran.stderr
+        assert "resume, OMP_NUM_THREADS=1" in log.read_text()
+        assert "--resume runs/Hopper-v5__TD3__1" in log.read_text()
+        assert read_final(run_dir)["global_step"] == 400
+        out, err = follower.communicate(timeout=120)
+    finally:
+        for p in (job, follower):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert follower.returncode == 0, out + err
     assert "done     Hopper-v5__TD3__1  final score" in out and "(resumed)" in out
     assert "done     Hopper-v5__TD3__2  final score" in out
-    assert "2 done (1 resumed, 0 rerun after a failure)" in out
+    assert "2 done now (0 extended, 1 resumed, 0 rerun)" in out
