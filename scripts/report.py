@@ -1,18 +1,39 @@
-"""Scores runs the way the paper's tables do, beside the paper's numbers, and plots them.
+"""Scores runs the way the paper's tables do, beside the paper's numbers, and plots them as the paper lays out.
 
-    python scripts/report.py RUNS_DIR [--out DIR] [--format markdown|csv] [--json FILE]
+    python scripts/report.py RUNS_DIR [--out DIR] [--format markdown|csv] [--json FILE] [--include-unfinished]
 
-A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py and aeq_sac.py write both).
-Its score is the mean of its last 10 evaluations; runs are grouped by (env_id, exp_name) from args.json, so
-name runs after the paper's rows (AEQ-TD3, TD3, ...) to line them up with scripts/paper_results.csv. A table
-cell is the mean ± std over seeds of the scores, with their IQM and its 95% bootstrap confidence interval.
+A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py and aeq_sac.py write both); a
+folder without args.json is not a run (warned, skipped), nor are the folders scripts/sweep.py moved aside
+(NAME.failed-N, NAME.mismatched-N). A run's score is the mean of its last 10 evaluations; it is finished when
+it has final.json (which the scripts write last).
 
-The table goes to stdout. --out DIR also writes DIR/results.md and the plots: learning_curves.png always,
-familiarity.png (Fig. 4) when runs have familiarity.csv, penalty_q.png (Fig. 5) when they logged the
-aeq/penalty or aeq/ensemble_mean_q scalars, and bias.png (Figs. 6-7) when they have bias.csv.
+What a cell counts. A table cell holds the runs of one configuration: one script, env, exp_name and every
+flag in args.json the same except seed, run_name, resume and the flags a resume may change without changing
+the learning (scripts/sweep.py's FREE_ON_RESUME, total_timesteps excepted: a 100k trial and a 2M run are two
+cells). Each seed at most once: two folders with one seed in one configuration are an error naming both. Two
+configurations under one row name are two rows, each labelled by the flags where they differ, e.g.
+`AEQ-TD3 [total_timesteps=100000]`. The cell is the mean ± std over seeds of the scores, with their IQM and its
+95% percentile bootstrap interval. Unfinished runs (no final.json: in progress or stopped) are left out, each
+with a warning, and the cell says so: `4200.0 ± 1600.0 (3 of 5 at 2M, 2 left out)`; --include-unfinished
+counts them (`(3 of 5 at 2M)`), in the plots too.
+
+The table goes to stdout. --out DIR also writes DIR/results.md and one file per table and figure of the paper
+that the runs have (each row name has one colour in every figure; two configurations of one row differ by
+line style):
+    fig1_table1_curves.png   Table 1's rows, evaluation return per env (as the paper's Fig. 1)
+    fig2_table2_curves.png   Table 2's rows (Fig. 2)
+    table3_curves.png        Table 3's ablations, with AEQ-TD3 and TD3 in the ablations' envs
+    fig8_betas.png           Fig. 8: (a) beta_b varied, (b) beta_s varied, per env; TD3's final score dash-dotted
+    fig4_familiarity.png     Fig. 4, from runs with familiarity.csv
+    fig5_penalty_q_td3.png / _sac.png   Fig. 5, from runs that logged aeq/penalty or aeq/ensemble_mean_q
+    fig6_bias_td3.png, fig7_bias_sac.png   Figs. 6 and 7, from runs with bias.csv (TD3's and SAC's never overlaid)
+    custom_curves_td3.png / _sac.png   rows that are in no paper table, per script
+TD3-script and SAC-script runs share an axis only in fig1, where the paper puts SAC beside TD3.
 """
 import argparse
 import csv
+import hashlib
+import importlib.util
 import io
 import json
 import re
@@ -28,10 +49,51 @@ PAPER_RESULTS = Path(__file__).with_name("paper_results.csv")
 LAST_EVALUATIONS = 10  # the paper's score: the average of a run's last 10 evaluations
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0  # a fixed seed: the same runs always give the same interval
+CONFIDENCE_LEVEL = 0.95
 EVALUATION_COLUMNS = ["global_step", "return_mean"]
 BIAS_COLUMNS = ["global_step", "bias_mean", "normalized_bias_mean"]
 FAMILIARITY_COLUMNS = ["global_step", "index", "transition", "familiarity"]
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
+MOVED_ASIDE = re.compile(r"\.(failed|mismatched)-\d+$")  # scripts/sweep.py's folders of earlier attempts
+
+
+def load_sweep():
+    """scripts/sweep.py beside this file: its row names (VARIANTS), grids (GRIDS) and FREE_ON_RESUME."""
+    path = Path(__file__).with_name("sweep.py")
+    name = "aeq_sweep_for_report"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+SWEEP = load_sweep()
+# the Args fields a cell does not compare (every other field is the configuration)
+NOT_CONFIGURATION = set(SWEEP.FOLDER_FIELDS) | (set(SWEEP.FREE_ON_RESUME) - {"total_timesteps"})
+PAPER_FIGURE_ROWS = {row for grid in SWEEP.GRIDS.values() for row in grid.variants}
+
+# One colour per row name, in every figure: the sweep's VARIANTS (scripts/sweep.py), distinct from each other.
+ROW_COLORS = {
+    "AEQ-TD3": "#d62728", "AEQ-TD3-N2": "#ff7f0e", "TD3": "#1f77b4", "SAC-2M": "#2ca02c",
+    "AEQ-SAC": "#a50f15", "SAC": "#08519c", "SAC20": "#fdae6b", "REDQ": "#9467bd",
+    "TD3-Min-10": "#8c564b", "TD3-Mean-10": "#e377c2", "TD3-REDQ-10": "#7f7f7f", "AEQ-TD3-RF": "#bcbd22",
+    "AEQ-TD3-NF": "#17becf",
+    # Fig. 8: darker for smaller values; beta_b's in purples, beta_s's in greens
+    "AEQ-TD3-bb0.1-bs0.5": "#3f007d", "AEQ-TD3-bb0.3-bs0.5": "#6a51a3", "AEQ-TD3-bb0.7-bs0.5": "#9e9ac8",
+    "AEQ-TD3-bb0.5-bs0.1": "#00441b", "AEQ-TD3-bb0.5-bs0.3": "#238b45", "AEQ-TD3-bb0.5-bs0.7": "#74c476",
+}
+# other row names: one of these, chosen by a hash of the name (the same in every figure and every call)
+FALLBACK_COLORS = ("#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#e6550d", "#31a354",
+                   "#756bb1", "#636363", "#b5cf6b", "#e7ba52", "#ad494a", "#a55194", "#6baed6", "#fd8d3c")
+LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def row_color(name):
+    if name in ROW_COLORS:
+        return ROW_COLORS[name]
+    return FALLBACK_COLORS[int(hashlib.sha1(name.encode()).hexdigest(), 16) % len(FALLBACK_COLORS)]
 
 
 class UsageError(Exception):
@@ -45,10 +107,12 @@ def warn(message):
 @dataclass
 class Run:
     folder: Path
+    script: str | None
     env_id: str
     exp_name: str
     seed: int | None
-    total_timesteps: int | None  # None for old folders without args.json
+    total_timesteps: int | None
+    config: dict  # the Args fields a cell compares, and "script"
     steps: np.ndarray  # the global_step of each evaluation
     returns: np.ndarray  # the return_mean of each evaluation
     finished: bool
@@ -61,6 +125,19 @@ class Run:
     @property
     def last_step(self):
         return int(self.steps[-1])
+
+
+@dataclass
+class Group:
+    """The runs of one configuration: one row of the table."""
+    env_id: str
+    exp_name: str
+    script: str | None
+    config: dict
+    runs: list  # every run of the configuration, by seed
+    label: str = ""  # the row's name: exp_name, and the flags where it differs from the row's other configurations
+    differs: dict = field(default_factory=dict)  # those flags
+    counted: list = field(default_factory=list)  # the runs in the numbers (finished ones, unless --include-unfinished)
 
 
 def read_csv(path, columns):
@@ -94,33 +171,6 @@ def read_csv(path, columns):
     return {c: table[:, k] for k, c in enumerate(columns)}
 
 
-def run_identity(folder):
-    """(env_id, exp_name, seed, total_timesteps, eval_frequency) from args.json, else from an old folder name
-    {env_id}__{exp_name}__{seed}__{time}; None when neither says."""
-    args_path = folder / "args.json"
-    if args_path.exists():
-        try:
-            args = json.loads(args_path.read_text())["args"]
-            return (str(args["env_id"]), str(args["exp_name"]), args.get("seed"), args.get("total_timesteps"),
-                    args.get("eval_frequency"))
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}), using the folder name")
-    parts = folder.name.split("__")
-    if len(parts) == 4:
-        return parts[0], parts[1], int(parts[2]) if parts[2].isdigit() else None, None, None
-    warn(f"{folder}: no readable args.json and not named {{env_id}}__{{exp_name}}__{{seed}}__{{time}}: skipped")
-    return None
-
-
-def is_finished(folder, last_step, total_timesteps, eval_frequency):
-    # final.json marks a finished run; an old folder without args.json does not say how long it was meant to run
-    if (folder / "final.json").exists() or total_timesteps is None:
-        return True
-    if eval_frequency:  # the last evaluation is at the last multiple of eval_frequency <= total_timesteps
-        return last_step + eval_frequency > total_timesteps
-    return last_step >= total_timesteps
-
-
 def read_scalars(folder, tags):
     """{tag: (steps, values)} of the TensorBoard scalars among `tags` in the folder's event files."""
     if not any(folder.glob("events.out.tfevents.*")):
@@ -140,30 +190,62 @@ def read_scalars(folder, tags):
         return {}
 
 
+def read_args(folder):
+    """(script, args dict) from args.json, or None with a warning."""
+    try:
+        data = json.loads((folder / "args.json").read_text())
+        args = data["args"]
+        for key in ("env_id", "exp_name", "seed"):
+            args[key]
+        return data.get("script"), args
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}): skipped")
+        return None
+
+
+def is_finished(folder, total_timesteps):
+    """final.json, which the scripts write last, and at the run's budget (a resume removes it first)."""
+    try:
+        final = json.loads((folder / "final.json").read_text())
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError) as e:
+        warn(f"{folder}: final.json unreadable ({e}): taken as unfinished")
+        return False
+    reached = final.get("global_step") if isinstance(final, dict) else None
+    return total_timesteps is None or reached is None or reached >= total_timesteps
+
+
 def run_folders(runs_dir):
-    """RUNS_DIR itself and every folder below it that holds args.json, evaluations.csv or TensorBoard events,
-    except the failed attempts scripts/sweep.py moved aside (NAME.failed-N: the same run again, not a seed)."""
+    """RUNS_DIR itself and every folder below it with args.json; folders with evaluations.csv or TensorBoard
+    events but no args.json are no runs (warned), nor are the earlier attempts scripts/sweep.py moved aside
+    (NAME.failed-N, NAME.mismatched-N: the same seed again)."""
     folders = [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]
-    runs = [d for d in folders if (d / "args.json").exists() or (d / "evaluations.csv").exists()
-            or any(d.glob("events.out.tfevents.*"))]
-    failed = [d for d in runs if re.search(r"\.failed-\d+$", d.name)]
-    for d in failed:
-        warn(f"{d}: a failed attempt that scripts/sweep.py moved aside: skipped")
-    return [d for d in runs if d not in failed]
+    runs = []
+    for d in folders:
+        if not (d / "args.json").exists():
+            if (d / "evaluations.csv").exists() or any(d.glob("events.out.tfevents.*")):
+                warn(f"{d}: no args.json: not a run, skipped")
+            continue
+        if d != runs_dir and MOVED_ASIDE.search(d.name):
+            warn(f"{d}: an earlier attempt that scripts/sweep.py moved aside: skipped")
+            continue
+        runs.append(d)
+    return runs
 
 
 def load_runs(runs_dir, optional=False):
     """The runs under runs_dir that have at least one evaluation; with optional=True also their bias.csv,
-    familiarity.csv and Fig. 5 scalars. Every folder skipped, and every run still in progress, gets a warning."""
+    familiarity.csv and Fig. 5 scalars. Every folder skipped gets a warning."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         raise UsageError(f"{runs_dir} is not a folder")
     runs = []
     for folder in run_folders(runs_dir):
-        identity = run_identity(folder)
-        if identity is None:
+        read = read_args(folder)
+        if read is None:
             continue
-        env_id, exp_name, seed, total_timesteps, eval_frequency = identity
+        script, args = read
         if not (folder / "evaluations.csv").exists():
             warn(f"{folder}: no evaluations.csv: skipped")
             continue
@@ -172,11 +254,11 @@ def load_runs(runs_dir, optional=False):
             warn(f"{folder}: " + ("evaluations.csv unusable: skipped" if evaluations is None else
                                   "no evaluations yet: skipped"))
             continue
-        run = Run(folder, env_id, exp_name, seed, total_timesteps, evaluations["global_step"],
-                  evaluations["return_mean"], False)
-        run.finished = is_finished(folder, run.last_step, total_timesteps, eval_frequency)
-        if not run.finished:
-            warn(f"{folder}: in progress (or stopped) at step {run.last_step} of {total_timesteps}")
+        total = args.get("total_timesteps")
+        config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION}
+        config["script"] = script
+        run = Run(folder, script, str(args["env_id"]), str(args["exp_name"]), args.get("seed"), total, config,
+                  evaluations["global_step"], evaluations["return_mean"], is_finished(folder, total))
         if optional:
             for name, columns in (("bias", BIAS_COLUMNS), ("familiarity", FAMILIARITY_COLUMNS)):
                 if (folder / f"{name}.csv").exists():
@@ -192,13 +274,51 @@ def load_runs(runs_dir, optional=False):
     return runs
 
 
-def group_runs(runs):
-    """{(env_id, exp_name): [runs sorted by seed]}, sorted by key."""
+def config_key(config):
+    return tuple(sorted((k, json.dumps(v, sort_keys=True)) for k, v in config.items()))
+
+
+def show(value):
+    if isinstance(value, list):
+        return ",".join(map(str, value)) or "()"
+    return str(value)
+
+
+def group_runs(runs, include_unfinished=False):
+    """[Group] sorted by env, exp_name and label: one per configuration. Raises UsageError when one seed occurs
+    twice in a configuration (naming both folders)."""
     groups = defaultdict(list)
     for run in runs:
-        groups[(run.env_id, run.exp_name)].append(run)
-    return {key: sorted(rs, key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
-            for key, rs in sorted(groups.items())}
+        groups[(run.env_id, run.exp_name, config_key(run.config))].append(run)
+    out = []
+    for (env_id, exp_name, _), members in groups.items():
+        members.sort(key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
+        seen = {}
+        for run in members:
+            if run.seed in seen:
+                raise UsageError(f"{seen[run.seed].folder} and {run.folder} are both seed {run.seed} of one "
+                                 f"configuration ({env_id}, {exp_name}): a cell counts each seed once; move one "
+                                 "of them out of the folder reported")
+            seen[run.seed] = run
+        out.append(Group(env_id, exp_name, members[0].script, members[0].config, members))
+    # two configurations under one row name: label each by the flags where they differ
+    by_row = defaultdict(list)
+    for g in out:
+        by_row[(g.env_id, g.exp_name)].append(g)
+    for (_, exp_name), row in by_row.items():
+        varying = sorted({k for g in row for k in set(g.config) | set(row[0].config)
+                          if len({json.dumps(h.config.get(k), sort_keys=True) for h in row}) > 1})
+        for g in row:
+            g.differs = {k: g.config.get(k, "(absent)") for k in varying}
+            g.label = exp_name + (f" [{', '.join(f'{k}={show(v)}' for k, v in g.differs.items())}]" if varying else "")
+    for g in out:
+        g.counted = g.runs if include_unfinished else [r for r in g.runs if r.finished]
+        for r in g.runs:
+            if not r.finished:
+                warn(f"{r.folder}: unfinished (last evaluation at step {r.last_step} of {r.total_timesteps}): "
+                     + ("counted (--include-unfinished)" if include_unfinished
+                        else "left out (--include-unfinished counts it)"))
+    return sorted(out, key=lambda g: (g.env_id, g.exp_name, g.label))
 
 
 def paper_results():
@@ -226,56 +346,86 @@ def paper_cell(paper, env_id, exp_name, steps):
 
 def iqm_with_ci(scores):
     """The interquartile mean of the scores (scipy's trim_mean, 25% cut at each end) and its 95% percentile
-    bootstrap interval; (iqm, None, None) for one score. With fewer than 4 scores nothing is cut."""
+    bootstrap interval (BOOTSTRAP_RESAMPLES resamples, seed BOOTSTRAP_SEED); (iqm, None, None) for one score.
+    With fewer than 4 scores nothing is cut."""
     iqm = float(stats.trim_mean(scores, 0.25))
     if len(scores) < 2:
         return iqm, None, None
     # the percentile method: BCa is undefined when resamples tie, which they often do with 5 seeds
     ci = stats.bootstrap((scores,), lambda x, axis: stats.trim_mean(x, 0.25, axis=axis),
-                         n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=0.95, method="percentile",
+                         n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE_LEVEL, method="percentile",
                          rng=np.random.default_rng(BOOTSTRAP_SEED)).confidence_interval
     return iqm, float(ci.low), float(ci.high)
 
 
+def budget_text(steps):
+    """2000000 -> 2M, 300000 -> 300k, others as they are."""
+    if steps is None:
+        return "?"
+    for unit, size in (("M", 1_000_000), ("k", 1000)):
+        if steps >= size and steps % size == 0:
+            return f"{steps // size}{unit}"
+    return str(steps)
+
+
 def results_table(groups):
-    """One dict per (env_id, exp_name): the table's numbers and each run's."""
+    """One dict per Group: the table's numbers and each run's."""
     paper = paper_results()
     cells = []
-    for (env_id, exp_name), runs in groups.items():
-        scores = np.array([r.score for r in runs])
-        planned = [r.total_timesteps for r in runs if r.total_timesteps is not None]
-        iqm, ci_low, ci_high = iqm_with_ci(scores)
-        ref = paper_cell(paper, env_id, exp_name, max(planned) if planned else max(r.last_step for r in runs))
+    for g in groups:
+        runs, counted = g.runs, g.counted
+        budget = g.config.get("total_timesteps")
+        scores = np.array([r.score for r in counted])
+        iqm, ci_low, ci_high = iqm_with_ci(scores) if len(scores) else (None, None, None)
+        ref = paper_cell(paper, g.env_id, g.exp_name, budget if budget is not None else max(r.last_step for r in runs))
         cells.append({
-            "env_id": env_id, "exp_name": exp_name, "seeds": len(runs),
-            "steps": min(r.last_step for r in runs), "in_progress": sum(not r.finished for r in runs),
+            "env_id": g.env_id, "exp_name": g.exp_name, "label": g.label, "script": g.script,
+            "differs": g.differs, "budget": budget, "seeds": len(counted), "runs_total": len(runs),
+            "at_budget": sum(r.finished for r in runs), "left_out": len(runs) - len(counted),
+            "steps": min(r.last_step for r in counted) if counted else None,
             # np.std's default (ddof 0), as the previous summary did; the paper does not say which it used
-            "score_mean": float(scores.mean()), "score_std": float(scores.std()),
+            "score_mean": float(scores.mean()) if len(scores) else None,
+            "score_std": float(scores.std()) if len(scores) else None,
             "iqm": iqm, "iqm_ci_low": ci_low, "iqm_ci_high": ci_high,
             "paper_table": ref[0] if ref else None, "paper_steps": ref[1] if ref else None,
             "paper_mean": ref[2] if ref else None, "paper_std": ref[3] if ref else None,
             "runs": [{"folder": str(r.folder), "seed": r.seed, "score": r.score, "last_step": r.last_step,
-                      "total_timesteps": r.total_timesteps, "finished": r.finished} for r in runs],
+                      "total_timesteps": r.total_timesteps, "finished": r.finished, "counted": r in counted}
+                     for r in runs],
         })
     return cells
 
 
+def unfinished_note(c):
+    """'(3 of 5 at 2M, 2 left out)' for a cell whose runs have not all reached their budget, else ''."""
+    if c["at_budget"] == c["runs_total"]:
+        return ""
+    left = f", {c['left_out']} left out" if c["left_out"] else ""
+    return f" ({c['at_budget']} of {c['runs_total']} at {budget_text(c['budget'])}{left})"
+
+
 def markdown_table(cells):
-    lines = ["| env | exp_name | seeds | steps | score (mean ± std) | IQM [95% CI] | paper (table, steps: mean ± std) |",
+    lines = ["| env | row | seeds | steps | score (mean ± std) | IQM [95% CI] | paper (table, steps: mean ± std) |",
              "|---|---|---|---|---|---|---|"]
     for c in cells:
-        steps = f"{c['steps']}" + (f" ({c['in_progress']} in progress)" if c["in_progress"] else "")
-        ci = f"[{c['iqm_ci_low']:.1f}, {c['iqm_ci_high']:.1f}]" if c["iqm_ci_low"] is not None else "[one seed]"
+        score = f"{c['score_mean']:.1f} ± {c['score_std']:.1f}" if c["seeds"] else "-"
+        if not c["seeds"]:
+            iqm = "-"
+        elif c["iqm_ci_low"] is None:
+            iqm = f"{c['iqm']:.1f} [one seed]"
+        else:
+            iqm = f"{c['iqm']:.1f} [{c['iqm_ci_low']:.1f}, {c['iqm_ci_high']:.1f}]"
         paper = (f"Table {c['paper_table']}, {c['paper_steps']}: {c['paper_mean']:.1f} ± {c['paper_std']:.1f}"
                  if c["paper_table"] is not None else "-")
-        lines.append(f"| {c['env_id']} | {c['exp_name']} | {c['seeds']} | {steps} | "
-                     f"{c['score_mean']:.1f} ± {c['score_std']:.1f} | {c['iqm']:.1f} {ci} | {paper} |")
+        lines.append(f"| {c['env_id']} | {c['label']} | {c['seeds']} | {c['steps'] if c['steps'] is not None else '-'} "
+                     f"| {score}{unfinished_note(c)} | {iqm} | {paper} |")
     return "\n".join(lines) + "\n"
 
 
 def csv_table(cells):
     out = io.StringIO()
-    writer = csv.DictWriter(out, [k for k in cells[0] if k != "runs"], extrasaction="ignore", lineterminator="\n")
+    writer = csv.DictWriter(out, [k for k in cells[0] if k not in ("runs", "differs")], extrasaction="ignore",
+                            lineterminator="\n")
     writer.writeheader()
     writer.writerows(cells)
     return out.getvalue()
@@ -306,29 +456,27 @@ def figure(rows, cols, titles=None):
     return plt, fig, axes
 
 
-def exp_colors(groups):
-    names = sorted({exp for _, exp in groups})
-    return {name: f"C{k % 10}" for k, name in enumerate(names)}
+def line_styles(groups):
+    """{id(group): line style}: a row name's configurations in one env get "-", "--", ... in label order."""
+    styles = {}
+    by_row = defaultdict(list)
+    for g in groups:
+        by_row[(g.env_id, g.exp_name)].append(g)
+    for row in by_row.values():
+        for k, g in enumerate(sorted(row, key=lambda g: g.label)):
+            styles[id(g)] = LINE_STYLES[k % len(LINE_STYLES)]
+    return styles
 
 
-def plot_bands(groups, curves_of, path, row_labels, title, zero_line=False):
-    """One column per env, one row per entry of row_labels, one line per exp-name: the mean over seeds of
-    curves_of(run)[row] with a ± std band. Nothing is written when no run has any curve."""
-    curves = {key: [curves_of(r) for r in runs] for key, runs in groups.items()}
-    envs = sorted({env for (env, _), cs in curves.items() if any(cs)})
-    if not envs:
-        return None
-    plt, fig, axes = figure(len(row_labels), len(envs), envs)
-    colors = exp_colors(groups)
-    for (env, exp), per_run in curves.items():
-        for row in range(len(row_labels)):
-            data = [c[row] for c in per_run if c and c[row] is not None]
-            if not data:
-                continue
-            x, mean, std = mean_std_curve(data)
-            ax = axes[row, envs.index(env)]
-            ax.plot(x, mean, color=colors[exp], label=f"{exp} ({len(data)} seed{'s' if len(data) > 1 else ''})")
-            ax.fill_between(x, mean - std, mean + std, color=colors[exp], alpha=0.2, linewidth=0)
+def draw_band(ax, group, data, style):
+    x, mean, std = mean_std_curve(data)
+    color = row_color(group.exp_name)
+    ax.plot(x, mean, color=color, linestyle=style,
+            label=f"{group.label} ({len(data)} seed{'s' if len(data) > 1 else ''})")
+    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+
+
+def finish_axes(axes, row_labels, zero_line=False):
     for row, label in enumerate(row_labels):
         for ax in axes[row]:
             ax.set_ylabel(label)
@@ -338,6 +486,9 @@ def plot_bands(groups, curves_of, path, row_labels, title, zero_line=False):
                 ax.legend(fontsize="small")
             if zero_line:
                 ax.axhline(0.0, color="black", linewidth=0.8)
+
+
+def save(plt, fig, path, title):
     fig.suptitle(title, fontsize="medium")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -345,40 +496,157 @@ def plot_bands(groups, curves_of, path, row_labels, title, zero_line=False):
     return path
 
 
-def plot_learning_curves(groups, path):
-    return plot_bands(groups, lambda r: [(r.steps, r.returns)], path, ["evaluation return"],
-                      "Evaluation return, mean ± std over seeds")
+def plot_bands(groups, curves_of, path, row_labels, title, zero_line=False):
+    """One column per env, one row per entry of row_labels, one line per group: the mean over its counted runs
+    of curves_of(run)[row] with a ± std band. Nothing is written when no run has any curve."""
+    curves = [(g, [curves_of(r) for r in g.counted]) for g in groups]
+    curves = [(g, cs) for g, cs in curves if any(cs)]
+    envs = sorted({g.env_id for g, _ in curves})
+    if not envs:
+        return None
+    plt, fig, axes = figure(len(row_labels), len(envs), envs)
+    styles = line_styles([g for g, _ in curves])
+    for g, per_run in curves:
+        for row in range(len(row_labels)):
+            data = [c[row] for c in per_run if c and c[row] is not None]
+            if data:
+                draw_band(axes[row, envs.index(g.env_id)], g, data, styles[id(g)])
+    finish_axes(axes, row_labels, zero_line)
+    return save(plt, fig, path, title)
 
 
-def plot_bias(groups, path):
-    # Figs. 6-7: the bias of the ensemble's Q against Monte-Carlo returns, raw and normalized
+def return_curve(run):
+    return [(run.steps, run.returns)]
+
+
+def with_references(groups, rows, references):
+    """The groups of `rows`, and of `references` only in the envs where some group of `rows` is."""
+    own = [g for g in groups if g.exp_name in rows]
+    envs = {g.env_id for g in own}
+    return own + [g for g in groups if g.exp_name in references and g.env_id in envs]
+
+
+def plot_paper_curves(groups, out):
+    """Tables 1, 2 and 3's learning curves, each in its own file; [paths written]."""
+    grids = SWEEP.GRIDS
+    table3_own = tuple(v for v in grids["table 3"].variants if v not in ("AEQ-TD3", "TD3"))
+    written = []
+    for name, title, selection in (
+            ("fig1_table1_curves.png", "Table 1 (Fig. 1): evaluation return, mean ± std over seeds",
+             [g for g in groups if g.exp_name in grids["table 1"].variants]),
+            ("fig2_table2_curves.png", "Table 2 (Fig. 2): evaluation return, mean ± std over seeds",
+             [g for g in groups if g.exp_name in grids["table 2"].variants]),
+            ("table3_curves.png", "Table 3's ablations (Fig. 3's runs): evaluation return, mean ± std over seeds",
+             with_references(groups, table3_own, ("AEQ-TD3", "TD3")))):
+        path = plot_bands(selection, return_curve, out / name, ["evaluation return"], title)
+        if path is not None:
+            written.append(path)
+    return written
+
+
+FIG8_ROW = re.compile(r"AEQ-TD3-bb([\d.]+)-bs([\d.]+)")
+
+
+def plot_fig8(groups, path):
+    """Fig. 8: per env, (a) beta_b varied with beta_s = 0.5 and (b) beta_s varied with beta_b = 0.5, AEQ-TD3 being
+    the point (0.5, 0.5) of both; TD3's mean final score as a dash-dotted line."""
+    panels = ({}, {})
+    for g in groups:
+        found = FIG8_ROW.fullmatch(g.exp_name)
+        if found and found[2] == "0.5":
+            panels[0].setdefault(g.env_id, []).append(g)
+        if found and found[1] == "0.5":
+            panels[1].setdefault(g.env_id, []).append(g)
+    envs = sorted(set(panels[0]) | set(panels[1]))
+    if not envs:
+        return None
+    plt, fig, axes = figure(len(envs), 2, ["(a) β_b varied, β_s = 0.5", "(b) β_s varied, β_b = 0.5"])
+    for row, env in enumerate(envs):
+        centre = [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env]
+        for col in range(2):
+            ax = axes[row, col]
+            members = panels[col].get(env, []) + centre
+            styles = line_styles(members)
+            for g in members:
+                data = [(r.steps, r.returns) for r in g.counted]
+                if data:
+                    draw_band(ax, g, data, styles[id(g)])
+            for g in (g for g in groups if g.exp_name == "TD3" and g.env_id == env and g.counted):
+                ax.axhline(np.mean([r.score for r in g.counted]), color=row_color("TD3"), linestyle="-.",
+                           label=f"{g.label} final score")
+    finish_axes(axes, ["evaluation return"] * len(envs))
+    for row, env in enumerate(envs):
+        for ax in axes[row]:
+            ax.set_ylabel(f"{env}: evaluation return")
+    return save(plt, fig, path, "Fig. 8: sensitivity to β_b and β_s, mean ± std over seeds")
+
+
+def short(script):
+    return (script or "unknown").removeprefix("aeq_")
+
+
+def by_script(groups):
+    scripts = defaultdict(list)
+    for g in groups:
+        scripts[g.script].append(g)
+    return sorted(scripts.items(), key=lambda kv: str(kv[0]))
+
+
+def plot_custom(groups, out):
+    """The rows in no paper table, one file per script."""
+    written = []
+    for script, members in by_script([g for g in groups if g.exp_name not in PAPER_FIGURE_ROWS]):
+        path = plot_bands(members, return_curve, out / f"custom_curves_{short(script)}.png", ["evaluation return"],
+                          f"Rows in no paper table ({script}): evaluation return, mean ± std over seeds")
+        if path is not None:
+            written.append(path)
+    return written
+
+
+BIAS_FILES = {"aeq_td3": ("fig6_bias_td3.png", "Fig. 6"), "aeq_sac": ("fig7_bias_sac.png", "Fig. 7")}
+
+
+def plot_bias(groups, out):
+    """Figs. 6-7: the bias of the ensemble's Q against Monte-Carlo returns, raw and normalized; one file per
+    script (TD3 and SAC measure it differently)."""
     def curves(run):
         b = run.optional.get("bias")
         return b and [(b["global_step"], b["bias_mean"]), (b["global_step"], b["normalized_bias_mean"])]
-    return plot_bands(groups, curves, path, ["bias", "normalized bias"], "Q bias (Figs. 6-7), mean ± std over seeds",
-                      zero_line=True)
+    written = []
+    for script, members in by_script(groups):
+        name, fig = BIAS_FILES.get(script, (f"bias_{short(script)}.png", "bias"))
+        path = plot_bands(members, curves, out / name, ["bias", "normalized bias"],
+                          f"Q bias ({fig}, {script}), mean ± std over seeds", zero_line=True)
+        if path is not None:
+            written.append(path)
+    return written
 
 
-def plot_penalty_q(groups, path):
-    # Fig. 5: the penalty term and the ensemble's mean Q over training
+def plot_penalty_q(groups, out):
+    """Fig. 5: the penalty term and the ensemble's mean Q over training, one file per script."""
     def curves(run):
         s = run.optional.get("scalars")
         return s and [s.get(tag) for tag in FIG5_TAGS]
-    return plot_bands(groups, curves, path, list(FIG5_TAGS.values()),
-                      "Penalty and mean Q (Fig. 5), mean ± std over seeds")
+    written = []
+    for script, members in by_script(groups):
+        path = plot_bands(members, curves, out / f"fig5_penalty_q_{short(script)}.png", list(FIG5_TAGS.values()),
+                          f"Penalty and mean Q (Fig. 5, {script}), mean ± std over seeds")
+        if path is not None:
+            written.append(path)
+    return written
 
 
 def plot_familiarity(groups, path):
-    """Fig. 4: F over training of each tracked transition, one panel per (env, exp-name), from the run with the
-    lowest seed that has familiarity.csv."""
-    chosen = {key: next((r for r in runs if "familiarity" in r.optional), None) for key, runs in groups.items()}
-    chosen = {key: run for key, run in chosen.items() if run is not None}
+    """Fig. 4: F over training of each tracked transition, one panel per row of the table, from its counted run
+    with the lowest seed that has familiarity.csv."""
+    chosen = [(g, next((r for r in g.counted if "familiarity" in r.optional), None)) for g in groups]
+    chosen = [(g, run) for g, run in chosen if run is not None]
     if not chosen:
         return None
     cols = min(3, len(chosen))
     rows = -(-len(chosen) // cols)
     plt, fig, axes = figure(rows, cols)
-    for k, ((env, exp), run) in enumerate(chosen.items()):
+    for k, (g, run) in enumerate(chosen):
         ax = axes.flat[k]
         f = run.optional["familiarity"]
         # a slot refilled after an eviction holds a new transition: each (index, transition) pair is one life
@@ -386,7 +654,7 @@ def plot_familiarity(groups, path):
         for transition, index in lives:
             at = (f["transition"] == transition) & (f["index"] == index)
             ax.plot(f["global_step"][at], f["familiarity"][at], label=f"transition {int(transition)}")
-        ax.set_title(f"{env}, {exp}, seed {run.seed}")
+        ax.set_title(f"{g.env_id}, {g.label}, seed {run.seed}", fontsize="small")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("familiarity F (Eq. 10)")
         ax.grid(alpha=0.3)
@@ -394,35 +662,31 @@ def plot_familiarity(groups, path):
             ax.legend(fontsize="small")
     for ax in list(axes.flat)[len(chosen):]:
         ax.set_visible(False)
-    fig.suptitle("Familiarity of tracked transitions (Fig. 4)", fontsize="medium")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save(plt, fig, path, "Familiarity of tracked transitions (Fig. 4)")
 
 
 def write_report(groups, cells, out):
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.md").write_text(markdown_table(cells))
-    written = [out / "results.md"]
-    for plot, name in ((plot_learning_curves, "learning_curves.png"), (plot_familiarity, "familiarity.png"),
-                       (plot_penalty_q, "penalty_q.png"), (plot_bias, "bias.png")):
-        path = plot(groups, out / name)
+    written = [out / "results.md", *plot_paper_curves(groups, out)]
+    for path in (plot_fig8(groups, out / "fig8_betas.png"), plot_familiarity(groups, out / "fig4_familiarity.png")):
         if path is not None:
             written.append(path)
-    return written
+    return written + plot_penalty_q(groups, out) + plot_bias(groups, out) + plot_custom(groups, out)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs_dir", nargs="?", default="runs", help="the folder holding the run folders")
-    parser.add_argument("--out", metavar="DIR", type=Path, help="write results.md and the plots into DIR")
+    parser.add_argument("--out", metavar="DIR", type=Path, help="write results.md and the figures into DIR")
     parser.add_argument("--format", choices=["markdown", "csv"], default="markdown",
                         help="how the table is printed to stdout")
     parser.add_argument("--json", metavar="FILE", type=Path, help="also write the table's numbers, and each run's, as JSON")
+    parser.add_argument("--include-unfinished", action="store_true",
+                        help="count the runs without final.json (in progress or stopped) in the cells and plots")
     args = parser.parse_args(argv)
     try:
-        groups = group_runs(load_runs(args.runs_dir, optional=args.out is not None))
+        groups = group_runs(load_runs(args.runs_dir, optional=args.out is not None), args.include_unfinished)
         cells = results_table(groups)
         if args.out is not None:
             for path in write_report(groups, cells, args.out):

@@ -1,7 +1,8 @@
-"""scripts/report.py on synthetic run folders (no training): the paper's table cells (per run the mean of its
-last 10 evaluations, per cell mean ± std over seeds), the IQM and its bootstrap interval, the CSV and JSON
-numbers, which plots get written, and the bad inputs a user meets (empty or missing folder, a folder without
-evaluations, a run killed mid-line, a run still in progress)."""
+"""scripts/report.py on hand-written run folders (no training): the paper's table cells (per run the mean of its
+last 10 evaluations, per cell mean ± std over seeds), what a cell holds (one configuration, each seed once,
+unfinished runs left out or marked), the IQM and its bootstrap interval, the CSV and JSON numbers, which figure files get written with
+which rows and colours, and the bad inputs a user meets (empty or missing folder, a folder without args.json or
+evaluations, a run killed mid-line, a duplicate seed)."""
 import csv
 import importlib.util
 import json
@@ -12,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats
+
+from scripts import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 REPORT = ROOT / "scripts" / "report.py"
@@ -28,17 +31,21 @@ def write_csv(path, header, rows):
 
 
 def write_run(runs, name, returns, env_id="HalfCheetah-v5", exp_name="AEQ-TD3", seed=1, total_timesteps=None,
-              eval_frequency=5000, args_json=True):
-    """A run folder with evaluations every eval_frequency steps; total_timesteps defaults to the last one."""
+              eval_frequency=5000, args_json=True, finished=True, script="aeq_td3", **flags):
+    """A run folder with evaluations every eval_frequency steps; total_timesteps defaults to the last one;
+    final.json when finished; `flags` go into args.json too."""
     folder = runs / name
     folder.mkdir(parents=True)
+    total = total_timesteps or len(returns) * eval_frequency
     if args_json:
-        total = total_timesteps or len(returns) * eval_frequency
-        (folder / "args.json").write_text(json.dumps({"script": "aeq_td3", "args": {
+        (folder / "args.json").write_text(json.dumps({"script": script, "args": {
             "env_id": env_id, "exp_name": exp_name, "seed": seed, "total_timesteps": total,
-            "eval_frequency": eval_frequency}}))
+            "eval_frequency": eval_frequency, "run_name": name, "resume": None, **flags}}))
     write_csv(folder / "evaluations.csv", ["global_step", "return_mean", "return_std", "length_mean"],
               [[(k + 1) * eval_frequency, r, 0.0, 1000] for k, r in enumerate(returns)])
+    if finished:
+        (folder / "final.json").write_text(json.dumps({"final_score": float(np.mean(returns[-10:] or [0])),
+                                                       "global_step": total, "wall_time_s": 1.0}))
     return folder
 
 
@@ -47,8 +54,8 @@ def run_report(capsys, *argv):
     return capsys.readouterr()
 
 
-def row_of(out, env_id, exp_name):
-    return next(line for line in out.splitlines() if line.startswith(f"| {env_id} | {exp_name} |"))
+def row_of(out, env_id, label):
+    return next(line for line in out.splitlines() if line.startswith(f"| {env_id} | {label} |"))
 
 
 def five_seeds(runs, scores, **kw):
@@ -61,8 +68,7 @@ def test_cells_are_mean_and_std_over_seeds_of_last_ten_evaluations(tmp_path, cap
     runs = tmp_path / "runs"
     write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", list(range(12)), seed=1)  # last 10: 2..11, mean 6.5
     write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [100.0] * 12, seed=2)
-    # an old folder without args.json is grouped by its name
-    write_run(runs, "Hopper-v5__TD3__1__102", [1.0, 3.0], args_json=False)
+    write_run(runs, "Hopper-v5__TD3__1", [1.0, 3.0], env_id="Hopper-v5", exp_name="TD3")
     out = run_report(capsys, runs).out
     scores = np.array([6.5, 100.0])
     cheetah = row_of(out, "HalfCheetah-v5", "AEQ-TD3")
@@ -77,6 +83,98 @@ def test_groups_come_from_args_json_not_the_folder_name(tmp_path, capsys):
     write_run(runs, "sweep_b", [20.0] * 3, env_id="Ant-v5", exp_name="TD3", seed=2)
     assert "| Ant-v5 | TD3 | 2 | 15000 | 15.0 ± 5.0 |" in run_report(capsys, runs).out
 
+
+# ---- what a cell holds ----
+
+def test_a_trial_and_a_full_run_of_one_row_are_two_labelled_rows(tmp_path, capsys):
+    """The issue's case: a 100k trial beside the 2M runs of the row is no extra seed of them."""
+    runs = tmp_path / "runs"
+    write_run(runs, "a/Hopper-v5__AEQ-TD3__1", [10.0] * 2, env_id="Hopper-v5", total_timesteps=100_000,
+              eval_frequency=50_000)
+    for seed in (1, 2):
+        write_run(runs, f"b/Hopper-v5__AEQ-TD3__{seed}", [1000.0 * seed] * 40, env_id="Hopper-v5", seed=seed,
+                  total_timesteps=2_000_000, eval_frequency=50_000)
+    out = run_report(capsys, runs).out
+    assert "| 1 | 100000 | 10.0 ± 0.0 |" in row_of(out, "Hopper-v5", "AEQ-TD3 [total_timesteps=100000]")
+    assert "| 2 | 2000000 | 1500.0 ± 500.0 |" in row_of(out, "Hopper-v5", "AEQ-TD3 [total_timesteps=2000000]")
+    assert "| Hopper-v5 | AEQ-TD3 |" not in out
+
+
+def test_direct_runs_of_one_script_split_by_their_flags(tmp_path, capsys):
+    """Runs without --exp-name are all named after the script: AEQ-TD3's and TD3's flags keep them apart, and
+    each seed occurs once per configuration."""
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        write_run(runs, f"aeq_{seed}", [100.0 * seed] * 3, exp_name="aeq_td3", seed=seed, num_q=10, q_target="aeq")
+        write_run(runs, f"td3_{seed}", [10.0 * seed] * 3, exp_name="aeq_td3", seed=seed, num_q=2, q_target="min")
+    out = run_report(capsys, runs).out
+    assert "| 2 | 15000 | 150.0 ± 50.0 |" in row_of(out, "HalfCheetah-v5", "aeq_td3 [num_q=10, q_target=aeq]")
+    assert "| 2 | 15000 | 15.0 ± 5.0 |" in row_of(out, "HalfCheetah-v5", "aeq_td3 [num_q=2, q_target=min]")
+
+
+def test_flags_that_do_not_change_the_learning_share_a_cell(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    free = [{"checkpoint_frequency": 50_000, "save_model": False, "track": False},
+            {"checkpoint_frequency": 100, "save_model": True, "track": True, "wandb_project_name": "x",
+             "wandb_entity": "me"}]
+    for seed, flags in enumerate(free, 1):
+        write_run(runs, f"r{seed}", [10.0 * seed] * 3, seed=seed, **flags)
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 2 | 15000 | 15.0 ± 5.0 |" in run_report(capsys, runs).out
+    assert set(sweep.FREE_ON_RESUME) - {"total_timesteps"} <= report.NOT_CONFIGURATION
+    assert "total_timesteps" not in report.NOT_CONFIGURATION
+
+
+def test_a_seed_twice_in_one_configuration_is_refused(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    first = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0] * 3)
+    copy = write_run(runs, "backup/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3)
+    write_run(runs, "other/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3, total_timesteps=30_000)  # another config
+    with pytest.raises(SystemExit) as e:
+        report.main([str(runs)])
+    assert e.value.code == (f"error: {first} and {copy} are both seed 1 of one configuration (HalfCheetah-v5, "
+                            "AEQ-TD3): a cell counts each seed once; move one of them out of the folder reported")
+    assert capsys.readouterr().out == ""
+
+
+def test_unfinished_runs_are_left_out_and_the_cell_says_so(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    for seed in (1, 2, 3):
+        write_run(runs, f"HalfCheetah-v5__AEQ-TD3__{seed}", [1000.0 * seed] * 4, seed=seed,
+                  total_timesteps=2_000_000, eval_frequency=500_000)
+    for seed in (4, 5):  # stopped at 500k of 2M: no final.json
+        write_run(runs, f"HalfCheetah-v5__AEQ-TD3__{seed}", [9000.0], seed=seed, total_timesteps=2_000_000,
+                  eval_frequency=500_000, finished=False)
+    res = run_report(capsys, runs)
+    assert "| 3 | 2000000 | 2000.0 ± 816.5 (3 of 5 at 2M, 2 left out) |" in row_of(res.out, "HalfCheetah-v5", "AEQ-TD3")
+    assert (f"warning: {runs / 'HalfCheetah-v5__AEQ-TD3__4'}: unfinished (last evaluation at step 500000 of "
+            "2000000): left out (--include-unfinished counts it)") in res.err
+
+    res = run_report(capsys, runs, "--include-unfinished")
+    scores = np.array([1000.0, 2000.0, 3000.0, 9000.0, 9000.0])
+    assert (f"| 5 | 500000 | {scores.mean():.1f} ± {scores.std():.1f} (3 of 5 at 2M) |"
+            in row_of(res.out, "HalfCheetah-v5", "AEQ-TD3"))
+    assert "counted (--include-unfinished)" in res.err
+
+
+def test_a_cell_with_no_finished_run_keeps_its_row(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    write_run(runs, "r", [1.0], total_timesteps=300_000, finished=False)
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 0 | - | - (0 of 1 at 300k, 1 left out) | - |" in run_report(capsys, runs).out
+
+
+def test_final_json_marks_a_finished_run(tmp_path, capsys):
+    """The last evaluation at the budget is not enough (the run may have been killed before its final.json);
+    final.json of an earlier budget neither (an extended run in progress)."""
+    runs = tmp_path / "runs"
+    write_run(runs, "a", [1.0] * 3, finished=False)  # evaluated at its budget, no final.json
+    extended = write_run(runs, "b", [1.0] * 3, seed=2, total_timesteps=30_000)
+    (extended / "final.json").write_text(json.dumps({"final_score": 1.0, "global_step": 15_000}))
+    loaded = {r.folder.name: r.finished for r in report.load_runs(runs)}
+    assert loaded == {"a": False, "b": False}
+    capsys.readouterr()
+
+
+# ---- the IQM and its interval ----
 
 def test_iqm_and_its_bootstrap_interval(tmp_path, capsys):
     runs = tmp_path / "runs"
@@ -114,6 +212,7 @@ def test_csv_and_json_hold_the_tables_numbers(tmp_path, capsys):
     assert float(row["iqm_ci_low"]) == pytest.approx(cell["iqm_ci_low"])
     assert sorted(r["seed"] for r in cell["runs"]) == [1, 2, 3, 4, 5]
     assert [r["score"] for r in sorted(cell["runs"], key=lambda r: r["seed"])] == scores
+    assert (cell["budget"], cell["at_budget"], cell["left_out"], cell["label"]) == (60000, 5, 0, "TD3")
 
 
 @pytest.mark.parametrize("total, table", [(300_000, "Table 2, 300000: 3220.0 ± 566.0"),
@@ -121,7 +220,7 @@ def test_csv_and_json_hold_the_tables_numbers(tmp_path, capsys):
 def test_sac_is_matched_to_the_table_with_the_closest_step_count(tmp_path, capsys, total, table):
     runs = tmp_path / "runs"
     write_run(runs, "Walker2d-v5__SAC__1", [1.0] * 3, env_id="Walker2d-v5", exp_name="SAC", total_timesteps=total,
-              eval_frequency=total // 3)
+              eval_frequency=total // 3, script="aeq_sac")
     assert table in run_report(capsys, runs).out
 
 
@@ -129,24 +228,120 @@ def test_a_budget_suffix_names_the_papers_row_at_that_budget(tmp_path, capsys):
     """scripts/sweep.py names Table 1's SAC SAC-2M (its folders would collide with Table 2's SAC otherwise)."""
     runs = tmp_path / "runs"
     write_run(runs, "Walker2d-v5__SAC-2M__1", [1.0] * 3, env_id="Walker2d-v5", exp_name="SAC-2M",
-              total_timesteps=30_000, eval_frequency=10_000)  # a short trial of the 2M-step row
+              total_timesteps=30_000, eval_frequency=10_000, script="aeq_sac")  # a short trial of the 2M-step row
     assert "Table 1, 2000000: 4563.8 ± 294.3" in row_of(run_report(capsys, runs).out, "Walker2d-v5", "SAC-2M")
 
 
-def test_failed_attempts_the_sweep_moved_aside_are_no_seeds(tmp_path, capsys):
+def test_folders_the_sweep_moved_aside_are_no_seeds(tmp_path, capsys):
     runs = tmp_path / "runs"
     write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0])
     failed = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1.failed-1", [1000.0])  # same args.json, same seed
+    mismatched = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1.mismatched-2", [1000.0])
     res = run_report(capsys, runs)
     assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 5000 | 10.0 ± 0.0 |" in res.out
-    assert f"warning: {failed}: a failed attempt that scripts/sweep.py moved aside: skipped" in res.err
+    for folder in (failed, mismatched):
+        assert f"warning: {folder}: an earlier attempt that scripts/sweep.py moved aside: skipped" in res.err
+    assert "| 1 | 5000 | 1000.0 ± 0.0 |" in run_report(capsys, mismatched).out  # named itself, it is reported
+
+
+# ---- figures ----
+
+def spy_figures(monkeypatch):
+    """{file name: [[(label, colour, line style), ...] per axis]} of every figure report.py saves."""
+    import matplotlib.colors
+
+    seen = {}
+    original = report.save
+
+    def save(plt, fig, path, title):
+        seen[Path(path).name] = [[(line.get_label(), matplotlib.colors.to_hex(line.get_color()), line.get_linestyle())
+                                  for line in ax.get_lines() if not line.get_label().startswith("_")]
+                                 for ax in fig.axes if ax.get_visible()]
+        return original(plt, fig, path, title)
+
+    monkeypatch.setattr(report, "save", save)
+    return seen
+
+
+def write_bias(folder):
+    write_csv(folder / "bias.csv", ["global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std",
+                                    "normalized_bias_mean", "normalized_bias_std"],
+              [[s, 1.0, 0.5, 0.5, 0.1, 0.1, 0.01] for s in (5000, 10000, 15000)])
+
+
+def test_each_table_and_figure_gets_its_own_file_with_fixed_colours(tmp_path, capsys, monkeypatch):
+    runs = tmp_path / "runs"
+    td3 = dict(eval_frequency=5000)
+    for env in ("Hopper-v5", "Ant-v5"):
+        for row in ("AEQ-TD3", "TD3"):
+            write_bias(write_run(runs, f"{env}__{row}__1", [1.0, 2.0, 3.0], env_id=env, exp_name=row, **td3))
+        write_run(runs, f"{env}__SAC-2M__1", [1.0, 2.0, 3.0], env_id=env, exp_name="SAC-2M", script="aeq_sac")
+    write_run(runs, "trial/Hopper-v5__AEQ-TD3__1", [1.0, 2.0], env_id="Hopper-v5", total_timesteps=10_000)
+    write_run(runs, "Ant-v5__TD3-Min-10__1", [1.0, 2.0, 3.0], env_id="Ant-v5", exp_name="TD3-Min-10")
+    for row in ("AEQ-SAC", "REDQ"):
+        write_bias(write_run(runs, f"Ant-v5__{row}__1", [1.0, 2.0, 3.0], env_id="Ant-v5", exp_name=row,
+                             script="aeq_sac"))
+    for b, s in (("0.1", "0.5"), ("0.5", "0.7")):
+        write_run(runs, f"HalfCheetah-v5__AEQ-TD3-bb{b}-bs{s}__1", [1.0, 2.0, 3.0], exp_name=f"AEQ-TD3-bb{b}-bs{s}")
+    for row in ("AEQ-TD3", "TD3"):
+        write_run(runs, f"HalfCheetah-v5__{row}__1", [1.0, 2.0, 3.0], exp_name=row)
+    write_run(runs, "mine_td3", [1.0, 2.0, 3.0], env_id="Ant-v5", exp_name="my-idea")
+    write_run(runs, "mine_sac", [1.0, 2.0, 3.0], env_id="Ant-v5", exp_name="my-sac-idea", script="aeq_sac")
+    seen = spy_figures(monkeypatch)
+    run_report(capsys, runs, "--out", tmp_path / "out")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted([*seen, "results.md"])
+    assert sorted(seen) == ["custom_curves_sac.png", "custom_curves_td3.png", "fig1_table1_curves.png",
+                            "fig2_table2_curves.png", "fig6_bias_td3.png", "fig7_bias_sac.png", "fig8_betas.png",
+                            "table3_curves.png"]
+
+    def rows(name):
+        return {label.split(" (")[0] for ax in seen[name] for label, _, _ in ax}
+
+    assert rows("fig1_table1_curves.png") == {"AEQ-TD3 [total_timesteps=10000]", "AEQ-TD3 [total_timesteps=15000]",
+                                              "AEQ-TD3", "TD3", "SAC-2M"}
+    assert rows("fig2_table2_curves.png") == {"AEQ-SAC", "REDQ"}
+    assert rows("table3_curves.png") == {"TD3-Min-10", "AEQ-TD3", "TD3"}  # Ant only: where the ablations are
+    assert len(seen["table3_curves.png"]) == 1
+    assert rows("fig6_bias_td3.png") == {"AEQ-TD3 [total_timesteps=15000]", "AEQ-TD3", "TD3"}
+    assert rows("fig7_bias_sac.png") == {"AEQ-SAC", "REDQ"}  # SAC's bias never on TD3's axes
+    assert rows("custom_curves_td3.png") == {"my-idea"} and rows("custom_curves_sac.png") == {"my-sac-idea"}
+    # Fig. 8: the beta_b panel and the beta_s panel, AEQ-TD3 in both, TD3's final score dash-dotted
+    (a, b) = seen["fig8_betas.png"]
+    assert {l.split(" (")[0] for l, _, _ in a} == {"AEQ-TD3-bb0.1-bs0.5", "AEQ-TD3", "TD3 final score"}
+    assert {l.split(" (")[0] for l, _, _ in b} == {"AEQ-TD3-bb0.5-bs0.7", "AEQ-TD3", "TD3 final score"}
+    assert next(style for l, _, style in a if l == "TD3 final score") == "-."
+
+    # one colour per row name in every figure; two configurations of a row differ by line style
+    colours = {}
+    for axes in seen.values():
+        for ax in axes:
+            for label, colour, _ in ax:
+                colours.setdefault(label.split(" [")[0].split(" (")[0].removesuffix(" final score"), set()).add(colour)
+    assert all(len(c) == 1 for c in colours.values()), colours
+    assert colours["TD3"] == {report.ROW_COLORS["TD3"]} and colours["AEQ-TD3"] == {report.ROW_COLORS["AEQ-TD3"]}
+    hopper = next(ax for ax in seen["fig1_table1_curves.png"] if any("10000" in l for l, _, _ in ax))
+    assert len({style for label, _, style in hopper if label.startswith("AEQ-TD3 [")}) == 2
+    # TD3-script and SAC-script runs share an axis only in fig1 (the paper's Fig. 1 has SAC beside TD3)
+    scripts = {"SAC-2M": "sac", "AEQ-SAC": "sac", "REDQ": "sac", "my-sac-idea": "sac"}
+    for name, axes in seen.items():
+        if name != "fig1_table1_curves.png":
+            for ax in axes:
+                assert len({scripts.get(l.split(" [")[0].split(" (")[0], "td3") for l, _, _ in ax}) <= 1, name
+
+
+def test_every_variant_of_the_sweep_has_its_own_colour():
+    assert set(report.ROW_COLORS) == set(sweep.VARIANTS)
+    assert len(set(report.ROW_COLORS.values())) == len(report.ROW_COLORS)
+    # another name: always the same colour, none of the paper's rows'
+    assert report.row_color("my-idea") == report.row_color("my-idea") in report.FALLBACK_COLORS
+    assert not set(report.FALLBACK_COLORS) & set(report.ROW_COLORS.values())
 
 
 def test_plots_are_written_only_for_the_files_the_runs_have(tmp_path, capsys):
     runs = tmp_path / "runs"
     write_run(runs, "a", [1.0, 2.0, 3.0])
     run_report(capsys, runs, "--out", tmp_path / "plain")
-    assert sorted(p.name for p in (tmp_path / "plain").iterdir()) == ["learning_curves.png", "results.md"]
+    assert sorted(p.name for p in (tmp_path / "plain").iterdir()) == ["fig1_table1_curves.png", "results.md"]
 
     for seed, folder in ((1, runs / "a"), (2, write_run(runs, "b", [2.0, 3.0, 4.0], seed=2))):
         write_csv(folder / "bias.csv", ["global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std",
@@ -162,7 +357,8 @@ def test_plots_are_written_only_for_the_files_the_runs_have(tmp_path, capsys):
             writer.add_scalar("aeq/ensemble_mean_q", -step / 100, step)
     out = run_report(capsys, runs, "--out", tmp_path / "full")
     assert sorted(p.name for p in (tmp_path / "full").iterdir()) == [
-        "bias.png", "familiarity.png", "learning_curves.png", "penalty_q.png", "results.md"]
+        "fig1_table1_curves.png", "fig4_familiarity.png", "fig5_penalty_q_td3.png", "fig6_bias_td3.png",
+        "results.md"]
     assert (tmp_path / "full" / "results.md").read_text() == out.out  # the table printed is the one written
     run = next(r for r in report.load_runs(runs, optional=True) if r.folder.name == "a")
     steps, values = run.optional["scalars"]["aeq/ensemble_mean_q"]  # read back through EventAccumulator
@@ -176,17 +372,7 @@ def test_mean_std_curve_averages_seeds_where_they_have_data():
     assert list(mean) == [1.0, 11.0, 20.0] and list(std) == [1.0, 1.0, 0.0]
 
 
-def test_run_in_progress_is_reported_with_its_step_count(tmp_path, capsys):
-    runs = tmp_path / "runs"
-    write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [1.0] * 6, total_timesteps=50_000)  # at step 30000
-    write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [3.0] * 10, seed=2, total_timesteps=52_000)  # done: last at 50000
-    done_early = write_run(runs, "HalfCheetah-v5__AEQ-TD3__3", [2.0] * 2, seed=3, total_timesteps=50_000)
-    (done_early / "final.json").write_text(json.dumps({"final_score": 2.0, "global_step": 10000}))
-    res = run_report(capsys, runs)
-    assert "| 3 | 10000 (1 in progress) | 2.0 ± 0.8 |" in res.out
-    assert f"{runs / 'HalfCheetah-v5__AEQ-TD3__1'}: in progress (or stopped) at step 30000 of 50000" in res.err
-    assert "__2" not in res.err and "__3" not in res.err
-
+# ---- bad inputs ----
 
 def test_truncated_last_line_is_dropped_with_a_warning(tmp_path, capsys):
     runs = tmp_path / "runs"
@@ -198,18 +384,20 @@ def test_truncated_last_line_is_dropped_with_a_warning(tmp_path, capsys):
     assert f"warning: {folder / 'evaluations.csv'}: dropped 1 truncated or malformed row" in res.err
 
 
-def test_folders_without_evaluations_are_skipped_with_a_warning(tmp_path, capsys):
+def test_folders_without_args_json_or_evaluations_are_skipped_with_a_warning(tmp_path, capsys):
     runs = tmp_path / "runs"
     write_run(runs, "good", [5.0])
     no_csv = runs / "no_csv"
     no_csv.mkdir()
     (no_csv / "args.json").write_text((runs / "good" / "args.json").read_text())
-    header_only = write_run(runs, "header_only", [])
+    header_only = write_run(runs, "header_only", [], seed=3)
+    no_args = write_run(runs, "Hopper-v5__TD3__1__102", [1.0, 3.0], args_json=False)  # an old folder: no run
     (runs / "good" / "notes").mkdir()  # a folder that is no run at all: ignored
     res = run_report(capsys, runs)
-    assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 5000 |" in res.out
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 5000 |" in res.out and "Hopper" not in res.out
     assert f"warning: {no_csv}: no evaluations.csv: skipped" in res.err
     assert f"warning: {header_only}: no evaluations yet: skipped" in res.err
+    assert f"warning: {no_args}: no args.json: not a run, skipped" in res.err
     assert "notes" not in res.err
 
 
