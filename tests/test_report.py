@@ -1,6 +1,7 @@
 """scripts/report.py on hand-written run folders (no training): the paper's table cells (per run the mean of its
 last 10 evaluations, per cell mean ± std over seeds), what a cell holds (one configuration, each seed once,
-unfinished runs left out or marked), the IQM and its bootstrap interval, the CSV and JSON numbers, which figure files get written with
+unfinished runs left out or marked), the IQM and its bootstrap interval against an independent computation,
+the paper's numbers against the paper's text, the CSV and JSON numbers, which figure files get written with
 which rows and colours, and the bad inputs a user meets (empty or missing folder, a folder without args.json or
 evaluations, a run killed mid-line, a duplicate seed)."""
 import csv
@@ -176,22 +177,83 @@ def test_final_json_marks_a_finished_run(tmp_path, capsys):
 
 # ---- the IQM and its interval ----
 
-def test_iqm_and_its_bootstrap_interval(tmp_path, capsys):
+def hand_bootstrap(scores, level, resamples, seed):
+    """A percentile bootstrap of the 25%-trimmed mean written out here, with its own random stream."""
+    rng = np.random.default_rng(seed)
+    n = len(scores)
+    draws = scores[rng.integers(0, n, size=(resamples, n))]
+    iqms = stats.trim_mean(draws, 0.25, axis=1)
+    return np.percentile(iqms, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+
+
+def test_the_iqm_interval_is_a_95_percent_percentile_bootstrap_of_the_iqm(tmp_path, capsys):
+    """report.py documents: 10,000 resamples, seed 0, percentile method, 95%, of scipy's trim_mean(0.25). The
+    interval must be exactly what scipy gives with those settings (another level, statistic, resample count
+    or seed draws other numbers) and, independently of scipy, close to a hand-written bootstrap. The settings
+    checked here are written out, not read from report.py. (Changing report.py's CONFIDENCE_LEVEL to 0.90 fails
+    this test: both comparisons.)"""
+    scores = np.array([120.0, 380.0, 410.0, 470.0, 520.0, 610.0, 700.0, 1900.0])
+    iqm, low, high = report.iqm_with_ci(scores)
+    assert iqm == pytest.approx(stats.trim_mean(scores, 0.25)) == pytest.approx(np.mean(scores[2:6]))
+    expected = stats.bootstrap((scores,), lambda x, axis: stats.trim_mean(x, 0.25, axis=axis), n_resamples=10_000,
+                               confidence_level=0.95, method="percentile", rng=np.random.default_rng(0))
+    assert (low, high) == pytest.approx((expected.confidence_interval.low, expected.confidence_interval.high),
+                                        rel=1e-12)
+
+    by_hand = hand_bootstrap(scores, 0.95, 200_000, seed=12345)
+    narrower = hand_bootstrap(scores, 0.90, 200_000, seed=12345)
+    of_the_mean = np.percentile(np.mean(scores[np.random.default_rng(1).integers(0, 8, (200_000, 8))], axis=1),
+                                [2.5, 97.5])
+    tolerance = 8.0  # the Monte-Carlo error of 10,000 resamples; each alternative below is further off
+    assert (low, high) == pytest.approx(tuple(by_hand), abs=tolerance)
+    assert abs(narrower[0] - by_hand[0]) + abs(narrower[1] - by_hand[1]) > 4 * tolerance
+    assert abs(of_the_mean[0] - by_hand[0]) + abs(of_the_mean[1] - by_hand[1]) > 4 * tolerance
+
+    # the cell shows it, and the fixed seed gives the same interval every time
+    for seed, score in enumerate(scores, 1):
+        write_run(tmp_path / "runs", f"r{seed}", [score] * 3, seed=seed)
+    out = run_report(capsys, tmp_path / "runs").out
+    assert f"| {iqm:.1f} [{low:.1f}, {high:.1f}] |" in out
+    assert report.iqm_with_ci(scores) == (iqm, low, high)
+
+
+def test_more_spread_between_the_seeds_a_wider_interval():
+    _, low, high = report.iqm_with_ci(np.array([100.0, 400.0, 450.0, 500.0, 2000.0]))
+    _, wide_low, wide_high = report.iqm_with_ci(np.array([100.0, 300.0, 450.0, 600.0, 2000.0]))
+    assert wide_high - wide_low > high - low
+
+
+# ---- the paper's numbers ----
+
+# Read off the paper's text (/work/shared/paper/aeq-ijcai23-extracted.txt), not off scripts/paper_results.csv:
+# a typo in the CSV must not be locked in by a test that reads the CSV.
+PAPER_TEXT_CELLS = [
+    # Table 1 (2M steps): "Half Cheetah-v2 ... 13212.75 672.51" (AEQ-TD3, the last column)
+    ("HalfCheetah-v5", "AEQ-TD3", 2_000_000, "Table 1, 2000000: 13212.8 ± 672.5"),
+    # Table 1: "Walker2d-v2 1816.40 1238.28 4563.80 294.28 4266.04 695.25 ..." (PPO, SAC, TD3)
+    ("Walker2d-v5", "TD3", 2_000_000, "Table 1, 2000000: 4266.0 ± 695.2"),
+    # Table 1: "Swimmer-v2 ... 137.82 8.74 128.46 14.11" (AEQ-TD3 N=2, AEQ-TD3)
+    ("Swimmer-v5", "AEQ-TD3-N2", 2_000_000, "Table 1, 2000000: 137.8 ± 8.7"),
+    # Table 2 (0.3M steps): "Ant-v2 2785 947 2603 1348 5561 767 4722 567 6005 103" (SAC ... AEQ-SAC)
+    ("Ant-v5", "AEQ-SAC", 300_000, "Table 2, 300000: 6005.0 ± 103.0"),
+    ("Ant-v5", "REDQ", 300_000, "Table 2, 300000: 5561.0 ± 767.0"),
+]
+
+
+@pytest.mark.parametrize("env_id, exp_name, total, shown", PAPER_TEXT_CELLS)
+def test_the_paper_cells_match_the_papers_text(tmp_path, capsys, env_id, exp_name, total, shown):
     runs = tmp_path / "runs"
-    scores = np.array([100.0, 400.0, 450.0, 500.0, 2000.0])
-    five_seeds(runs, scores)
-    report.main([str(runs), "--json", str(tmp_path / "r.json")])
-    out = capsys.readouterr().out
-    cell = json.loads((tmp_path / "r.json").read_text())["cells"][0]
-    iqm = stats.trim_mean(scores, 0.25)  # drops 100 and 2000
-    assert cell["iqm"] == pytest.approx(iqm) == pytest.approx(450.0)
-    assert scores.min() <= cell["iqm_ci_low"] < iqm < cell["iqm_ci_high"] <= scores.max()
-    assert f"| {iqm:.1f} [{cell['iqm_ci_low']:.1f}, {cell['iqm_ci_high']:.1f}] |" in out
-    # the fixed bootstrap seed: the same runs give the same interval
-    assert report.iqm_with_ci(scores) == report.iqm_with_ci(scores) == (iqm, cell["iqm_ci_low"], cell["iqm_ci_high"])
-    # more spread between the seeds, a wider interval
-    _, low, high = report.iqm_with_ci(np.array([100.0, 300.0, 450.0, 600.0, 2000.0]))
-    assert high - low > cell["iqm_ci_high"] - cell["iqm_ci_low"]
+    write_run(runs, "r", [1.0] * 3, env_id=env_id, exp_name=exp_name, total_timesteps=total,
+              eval_frequency=total // 3, script="aeq_sac" if "SAC" in exp_name or exp_name == "REDQ" else "aeq_td3")
+    assert shown in row_of(run_report(capsys, runs).out, env_id, exp_name)
+
+
+def test_the_csv_matches_the_paper_text_to_two_decimals():
+    paper = report.paper_results()
+    assert (1, 2_000_000, 13212.75, 672.51) in paper[("HalfCheetah", "AEQ-TD3")]
+    assert (1, 2_000_000, 4266.04, 695.25) in paper[("Walker2d", "TD3")]
+    assert (1, 2_000_000, 137.82, 8.74) in paper[("Swimmer", "AEQ-TD3-N2")]
+    assert (2, 300_000, 6005.0, 103.0) in paper[("Ant", "AEQ-SAC")]
 
 
 def test_csv_and_json_hold_the_tables_numbers(tmp_path, capsys):
