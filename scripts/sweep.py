@@ -73,13 +73,12 @@ from submitit.slurm.slurm import SlurmInfoWatcher
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # aeq_utils, and the scripts' Args
 RUNS = Path("runs")  # the scripts write runs/{run_name} under the current directory
 LOGS = RUNS / "sweep"  # per-run logs (NAME.log), attempts (NAME.attempts.json), job markers (NAME.job), submitit's
-EXIT_REQUEUE = 75  # a script stopped by SIGTERM exits with this after writing its checkpoint
-EXIT_DIVERGED = 65  # a NaN/inf loss ("error: training diverged by step N ...")
-EXIT_DISK_FULL = 74  # "error: ... no space left ..."; the sweep exits with it too when a full disk stopped it
-EXIT_SIGTERM = 143  # SIGTERM before any checkpoint
-EXIT_CTRL_C = 130
+# the scripts' exit codes (EXIT_DISK_FULL: the sweep exits with it too when a full disk stopped it)
+from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED as EXIT_CTRL_C,  # noqa: E402
+                              EXIT_REQUEUE, EXIT_SIGTERM)
 EXIT_BAD_EXTRA = 2  # an extra flag after -- that a script of the grid does not take
 MAX_FAILURES = 3  # attempts in a row that fail without progress before the sweep leaves a run alone
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
@@ -90,11 +89,9 @@ LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_
                      "SUSPENDED", "RESIZING", "SIGNALING", "STAGE_OUT"}
 
 # The Args fields a resumed run may take new values of (total_timesteps only larger): they do not change what
-# the run learns, so a run whose args.json differs from the plan only in these is no mismatch. The scripts
-# accept exactly these on --resume. scripts/report.py reads this too: a table cell ignores them (but
-# total_timesteps, which is a different experiment).
-FREE_ON_RESUME = ("total_timesteps", "checkpoint_frequency", "save_model", "track", "wandb_project_name",
-                  "wandb_entity")
+# the run learns, so a run whose args.json differs from the plan only in these is no mismatch. scripts/report.py
+# reads this too: a table cell ignores them (but total_timesteps, which is a different experiment).
+from aeq_utils.checkpoint import FREE_ON_RESUME  # noqa: E402
 # The fields that never count as a mismatch: seed and run_name are the folder's name, resume is the sweep's.
 FOLDER_FIELDS = ("seed", "run_name", "resume")
 
