@@ -3,17 +3,21 @@ baselines with the authors' structure, and each step against its fp32 matmul roo
 
     python benchmarks/speed.py --threads 1          # a few minutes on 2 CPU cores
     python benchmarks/speed.py --steps 5 --rounds 1 --sac-steps 1 --sac-utd 2  # smoke run
+    python benchmarks/speed.py --threads 1 --against 38c59f2  # also the scripts of that commit, in the same rounds
 
 Timings on a shared machine are noisy, so the variants run in interleaved rounds (A B C D, D C B A, ...)
 and the table reports each variant's median and the ratio of medians, which is what should be compared.
 """
 import argparse
 import copy
+import importlib.util
 import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -25,7 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import aeq_sac  # noqa: E402
 import aeq_td3  # noqa: E402
-from aeq_td3 import Actor, Args, Batch, ReplayBuffer, ensemble_target, make_env, step_env  # noqa: E402
+from aeq_td3 import Actor, Args, Batch, ReplayBuffer, ensemble_target  # noqa: E402
 
 ENV_ID = "HalfCheetah-v5"
 SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
@@ -285,29 +289,46 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
     return diffs
 
 
-class Runner:
-    """One variant's env, replay buffer, agent and current observation, persisting across rounds."""
+def scripts_at(rev):
+    """aeq_td3.py and aeq_sac.py as they were at git revision `rev`, imported as modules of their own."""
+    root, folder, modules = os.path.dirname(os.path.dirname(os.path.abspath(__file__))), tempfile.mkdtemp(), {}
+    for name in ("aeq_td3", "aeq_sac"):
+        source = subprocess.run(["git", "show", f"{rev}:{name}.py"], cwd=root, capture_output=True, text=True,
+                                check=True).stdout
+        path = os.path.join(folder, f"{name}_at_{rev}.py")
+        with open(path, "w") as f:
+            f.write(source)
+        spec = importlib.util.spec_from_file_location(f"{name}_at_{rev}", path)
+        modules[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(modules[name])
+    return modules
 
-    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None):
-        self.name = impl + (f"+compile({compile_mode})" if compile_mode else "")
+
+class Runner:
+    """One variant's env, replay buffer, agent and current observation, persisting across rounds. `script` is
+    the module whose AEQTD3, ReplayBuffer and step_env the ensemble variant runs (aeq_td3, or an older one)."""
+
+    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3,
+                 name=None):
+        self.name = name or impl + (f"+compile({compile_mode})" if compile_mode else "")
         self.impl, self.num_q = impl, num_q
-        self.args = Args(num_q=num_q, q_target=q_target, seed=seed, buffer_size=buffer_size)
+        self.args = script.Args(num_q=num_q, q_target=q_target, seed=seed, buffer_size=buffer_size)
         torch.manual_seed(seed)
-        self.env = make_env(ENV_ID, seed)()
+        self.env = script.make_env(ENV_ID, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
-        cls = aeq_td3.AEQTD3 if impl == "ensemble" else LoopAEQTD3
+        cls = script.AEQTD3 if impl == "ensemble" else LoopAEQTD3
         low, high = self.env.action_space.low, self.env.action_space.high
         self.agent = cls(self.args, obs_dim, act_dim, low, high, device)
         if compile_mode:
             self.agent.update_critics = torch.compile(self.agent.update_critics, mode=compile_mode)
             self.agent.update_actor = torch.compile(self.agent.update_actor, mode=compile_mode)
             self.agent.update_targets = torch.compile(self.agent.update_targets, mode=compile_mode)
-        self.rb = ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.device = device
+        self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
+        self.step_env, self.device = script.step_env, device
         self.obs, _ = self.env.reset(seed=seed)
         for _ in range(prefill):  # uniformly random actions, as before learning_starts
-            self.obs, _ = step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+            self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
         self.step = 0
 
     def run(self, steps):
@@ -320,7 +341,7 @@ class Runner:
                 action = agent.actor(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])[0]
                 action += torch.randn_like(action) * agent.actor.action_scale * args.exploration_noise
                 action = action.clamp(agent.action_low, agent.action_high).cpu().numpy()
-            self.obs, _ = step_env(self.env, self.obs, action, self.rb)
+            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
             data = self.rb.sample(args.batch_size)
             agent.update_critics(data)
             if self.step % args.policy_frequency == 0:
@@ -336,21 +357,21 @@ class SACRunner:
     """Runner's counterpart for AEQ-SAC: one variant's env, buffer and agent; a step is one environment step and
     its G updates."""
 
-    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size):
-        self.name, self.num_q = f"sac-{impl}", num_q
-        self.args = aeq_sac.Args(num_q=num_q, utd_ratio=utd_ratio, policy_frequency=utd_ratio, seed=seed,
-                                 buffer_size=buffer_size)
+    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac, name=None):
+        self.name, self.num_q = name or f"sac-{impl}", num_q
+        self.args = script.Args(num_q=num_q, utd_ratio=utd_ratio, policy_frequency=utd_ratio, seed=seed,
+                                buffer_size=buffer_size)
         torch.manual_seed(seed)
-        self.env = make_env(ENV_ID, seed)()
+        self.env = script.make_env(ENV_ID, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
-        cls = aeq_sac.AEQSAC if impl == "ensemble" else LoopAEQSAC
+        cls = script.AEQSAC if impl == "ensemble" else LoopAEQSAC
         self.agent = cls(self.args, obs_dim, act_dim, self.env.action_space.low, self.env.action_space.high, device)
-        self.rb = ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.device = device
+        self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
+        self.step_env, self.device = script.step_env, device
         self.obs, _ = self.env.reset(seed=seed)
         for _ in range(prefill):
-            self.obs, _ = step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+            self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
 
     def run(self, steps):
         """`steps` learning-phase environment steps of aeq_sac.train (act, env step, G updates), minus logging.
@@ -361,7 +382,7 @@ class SACRunner:
             with torch.no_grad():
                 obs = torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None]
                 action = agent.actor.get_action(obs)[0][0].cpu().numpy()
-            self.obs, _ = step_env(self.env, self.obs, action, self.rb)
+            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
             sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
         if device.type == "cuda":
             torch.cuda.synchronize()
@@ -509,6 +530,8 @@ def main(argv=None):
     # whenever the other core is busy and the timings swing by 3x: use --threads 1 there
     p.add_argument("--threads", type=int, default=0,
                    help="torch.set_num_threads; 0 (default): torch's own choice, as in training; 1 on a busy machine")
+    p.add_argument("--against", metavar="REV", help="also time the ensemble rows of the scripts at this git revision "
+                   "in the same interleaved rounds (a refactor's old code against the new)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = p.parse_args(argv)
@@ -526,21 +549,29 @@ def main(argv=None):
     if args.sac_num_q:
         print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
 
-    impls = ["ensemble", "loop"] + (["compile"] if args.compile else [])
+    old = scripts_at(args.against) if args.against else None
+    impls = ["ensemble", "loop"] + (["compile"] if args.compile else []) + (["old"] if old else [])
     runners, flops, peak_n = [], [], []
     for n in args.num_q:
         for impl in impls:
             compile_mode = args.compile if impl == "compile" else None
+            if impl == "old":
+                runners.append(Runner("ensemble", n, td3_target(n), device, args.seed, args.prefill, args.buffer_size,
+                                      script=old["aeq_td3"], name=f"ensemble@{args.against}"))
+                continue
             runners.append(Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
                                   args.prefill, args.buffer_size, compile_mode))
         # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
         flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
         peak_n.append(n)
-    sac_runners = []
+    sac_runners, sac_impls = [], 3 if old else 2
     for n in args.sac_num_q:
         sac_runners += [SACRunner(impl, n, args.sac_utd, device, args.seed, args.prefill, args.buffer_size)
                         for impl in ("ensemble", "loop")]
-        flops.append(matmul_flops(lambda r=sac_runners[-2]: r.run(1)))
+        if old:
+            sac_runners.append(SACRunner("ensemble", n, args.sac_utd, device, args.seed, args.prefill,
+                                         args.buffer_size, script=old["aeq_sac"], name=f"sac-ensemble@{args.against}"))
+        flops.append(matmul_flops(lambda r=sac_runners[-sac_impls]: r.run(1)))
         peak_n.append(n)
     peaks = {n: BmmPeak(n, device) for n in peak_n}
     funcs = ([lambda r=r: r.run(args.steps) for r in runners] + [lambda r=r: r.run(args.sac_steps) for r in sac_runners]
@@ -571,7 +602,8 @@ def main(argv=None):
               f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
               f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps:\n")
         head = ("| N | ensemble SPS | loop SPS | ensemble / loop |"
-                + (" compiled SPS | compiled / ensemble |" if args.compile else ""))
+                + (" compiled SPS | compiled / ensemble |" if args.compile else "")
+                + (f" ensemble@{args.against} SPS | ensemble / ensemble@{args.against} |" if old else ""))
         print(head)
         print("|" + "---|" * (head.count("|") - 1))
     for j, n in enumerate(args.num_q):
@@ -582,17 +614,28 @@ def main(argv=None):
             compiled = statistics.median(block[2])
             row.update(compiled_sps=compiled, compiled_ratio=compiled / row["ensemble_sps"], compiled_all=block[2])
             line += f" {compiled:.0f} | {row['compiled_ratio']:.2f}x |"
+        if old:
+            before = statistics.median(block[-1])
+            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
+            line += f" {before:.0f} | {row['old_ratio']:.2f}x |"
         print(line)
         results["sps"].append(row)
     if sac_runners:
         print(f"\nAEQ-SAC: learning-phase environment steps/s on {ENV_ID} (act + env step + G = {args.sac_utd} x "
               f"(sample(256) + critic update + target update), policy and alpha at the last), median of {args.rounds} "
               f"interleaved rounds of {args.sac_steps} environment steps:\n")
-        print("| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |")
-        print("|---|---|---|---|---|")
+        print("| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |"
+              + (f" ensemble@{args.against} | ensemble / ensemble@{args.against} |" if old else ""))
+        print("|---|---|---|---|---|" + ("---|---|" if old else ""))
     for k, n in enumerate(args.sac_num_q):
-        row = {**config_row(len(args.num_q) + k, n, sac_sps[2 * k:2 * k + 2]), "utd_ratio": args.sac_utd}
-        print(f"| {n} | {args.sac_utd} | {row['ensemble_sps']:.2f} | {row['loop_sps']:.2f} | {row['ratio']:.2f}x |")
+        block = sac_sps[sac_impls * k:sac_impls * (k + 1)]
+        row = {**config_row(len(args.num_q) + k, n, block), "utd_ratio": args.sac_utd}
+        line = f"| {n} | {args.sac_utd} | {row['ensemble_sps']:.2f} | {row['loop_sps']:.2f} | {row['ratio']:.2f}x |"
+        if old:
+            before = statistics.median(block[-1])
+            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
+            line += f" {before:.2f} | {row['old_ratio']:.2f}x |"
+        print(line)
         results["sac"].append(row)
     print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]]
                    + [(f"SAC N={row['num_q']} G={row['utd_ratio']}", row) for row in results["sac"]])

@@ -25,6 +25,8 @@ line style):
     table3_curves.png        Table 3's ablations, with AEQ-TD3 and TD3 in the ablations' envs
     fig8_betas.png           Fig. 8: (a) beta_b varied, (b) beta_s varied, per env; TD3's final score dash-dotted
     fig4_familiarity.png     Fig. 4, from runs with familiarity.csv
+    fig4_counts_theory.png, familiarity_theory.md   the tracked transitions' replay counts against theory/'s
+                             closed form for the run's buffer (theory.familiarity.expected_count)
     fig5_penalty_q_td3.png / _sac.png   Fig. 5, from runs that logged aeq/penalty or aeq/ensemble_mean_q
     fig6_bias_td3.png, fig7_bias_sac.png   Figs. 6 and 7, from runs with bias.csv (TD3's and SAC's never overlaid)
     custom_curves_td3.png / _sac.png   rows that are in no paper table, per script
@@ -52,7 +54,7 @@ BOOTSTRAP_SEED = 0  # a fixed seed: the same runs always give the same interval
 CONFIDENCE_LEVEL = 0.95
 EVALUATION_COLUMNS = ["global_step", "return_mean"]
 BIAS_COLUMNS = ["global_step", "bias_mean", "normalized_bias_mean"]
-FAMILIARITY_COLUMNS = ["global_step", "index", "transition", "familiarity"]
+FAMILIARITY_COLUMNS = ["global_step", "index", "transition", "count", "familiarity"]
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
 MOVED_ASIDE = re.compile(r"\.(failed|mismatched)-\d+$")  # scripts/sweep.py's folders of earlier attempts
 
@@ -665,6 +667,82 @@ def plot_familiarity(groups, path):
     return save(plt, fig, path, "Familiarity of tracked transitions (Fig. 4)")
 
 
+def counts_against_theory(groups):
+    """Each tracked transition's replay count in the counted runs beside theory/'s closed form for that buffer
+    (theory.familiarity.expected_count: uniform draws, batch_size x utd_ratio per step from learning_starts on).
+    Returns {id(group): (runs' counts, theory)} with counts {transition: (steps, [counts per run])} and theory
+    {transition: (steps, mean, std)}, for transitions that were never evicted."""
+    from theory.familiarity import expected_count
+
+    found = {}
+    for g in groups:
+        tracked = [r for r in g.counted if "familiarity" in r.optional]
+        if not tracked:
+            continue
+        c = g.config
+        draws, total = int(c["batch_size"]) * int(c.get("utd_ratio", 1)), int(c["total_timesteps"])
+        counts = defaultdict(list)
+        for run in tracked:
+            f = run.optional["familiarity"]
+            for transition in np.unique(f["transition"]):
+                at = f["transition"] == transition
+                if transition < int(c["buffer_size"]):  # first life of its slot: theory's transition index
+                    counts[int(transition)].append((f["global_step"][at], f["count"][at]))
+        transitions = sorted(counts)
+        mean, var = expected_count(int(c["buffer_size"]), draws, total, transitions, int(c["learning_starts"]))
+        steps = np.arange(1, total + 1)  # a row at global step G holds the count after step G - 1
+        theory = {k: (steps, mean[j], np.sqrt(var[j])) for j, k in enumerate(transitions)}
+        found[id(g)] = (counts, theory)
+    return found
+
+
+def familiarity_theory_table(groups, found):
+    """Markdown: at each tracked transition's last recorded step, the measured count (mean ± std over seeds)
+    against theory's E[c] ± sd."""
+    lines = ["| env | row | transition | step | seeds | count, measured (mean ± std) | count, theory (E ± sd) |",
+             "|---|---|---|---|---|---|---|"]
+    for g in groups:
+        if id(g) not in found:
+            continue
+        counts, theory = found[id(g)]
+        for transition in sorted(counts):
+            last = min(int(x[-1]) for x, _ in counts[transition])
+            measured = np.array([y[np.searchsorted(x, last)] for x, y in counts[transition]], dtype=float)
+            _, mean, sd = theory[transition]
+            lines.append(f"| {g.env_id} | {g.label} | {transition} | {last} | {len(measured)} | "
+                         f"{measured.mean():.1f} ± {measured.std():.1f} | {mean[last - 1]:.1f} ± {sd[last - 1]:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_counts_against_theory(groups, found, path):
+    """Each tracked transition's count over training (the mean over seeds) against theory's E[c] ± 2 sd."""
+    chosen = [g for g in groups if id(g) in found]
+    if not chosen:
+        return None
+    cols = min(2, len(chosen))
+    rows = -(-len(chosen) // cols)
+    plt, fig, axes = figure(rows, cols)
+    for k, g in enumerate(chosen):
+        ax, (counts, theory) = axes.flat[k], found[id(g)]
+        for j, transition in enumerate(sorted(counts)):
+            color = f"C{j % 10}"
+            x, mean, sd = theory[transition]
+            ax.plot(x, mean, color=color, linestyle="--", linewidth=1)
+            ax.fill_between(x, mean - 2 * sd, mean + 2 * sd, color=color, alpha=0.15, linewidth=0)
+            first_x = counts[transition][0][0]
+            measured = np.mean([np.interp(first_x, xs, ys) for xs, ys in counts[transition]], axis=0)
+            ax.plot(first_x, measured, color=color, marker=".", markersize=3, linewidth=0,
+                    label=f"transition {transition}")
+        ax.set_title(f"{g.env_id}, {g.label} (dots: runs, dashed: theory E[c] ± 2 sd)", fontsize="small")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("replay count c")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    for ax in list(axes.flat)[len(chosen):]:
+        ax.set_visible(False)
+    return save(plt, fig, path, "Replay counts of tracked transitions against theory/familiarity.py")
+
+
 def write_report(groups, cells, out):
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.md").write_text(markdown_table(cells))
@@ -672,6 +750,11 @@ def write_report(groups, cells, out):
     for path in (plot_fig8(groups, out / "fig8_betas.png"), plot_familiarity(groups, out / "fig4_familiarity.png")):
         if path is not None:
             written.append(path)
+    found = counts_against_theory(groups)
+    if found:
+        (out / "familiarity_theory.md").write_text(familiarity_theory_table(groups, found))
+        written += [out / "familiarity_theory.md",
+                    plot_counts_against_theory(groups, found, out / "fig4_counts_theory.png")]
     return written + plot_penalty_q(groups, out) + plot_bias(groups, out) + plot_custom(groups, out)
 
 
