@@ -141,7 +141,7 @@ class LoopAEQSAC:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate)
         self.log_alpha = torch.zeros((), device=device, requires_grad=True)  # autotuned, from alpha = 1 as AEQSAC
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.learning_rate)
-        self.target_entropy = aeq_sac.default_target_entropy(args.env_id, act_dim)
+        self.target_entropy = aeq_sac.default_target_entropy(args.env_id, action_low, action_high)
 
     def update_critics(self, data: Batch):
         args = self.args
