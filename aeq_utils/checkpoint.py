@@ -175,9 +175,6 @@ def load_checkpoint(run_dir, args, script):
     if not isinstance(ckpt, dict) or ckpt.get("script") != script:
         other = ckpt.get("script") if isinstance(ckpt, dict) else None
         raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {script}")
-    if "latest" not in ckpt.get("loop", {}):  # the loop's state before the scripts' machinery moved to aeq_utils/
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by an older version of {script} (before "
-                         "aeq_utils/), which this one cannot resume: resume it with that version, or rerun it")
     same = {f.name for f in fields(args)} - {"resume", *FREE_ON_RESUME}
     changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
     if changed:

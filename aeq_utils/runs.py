@@ -130,7 +130,10 @@ class Run:
         if self.ckpt is not None:
             self.start_step, loop = restore_training_state(self.ckpt, self.components, device)
             obs, self.eval_rows, self.nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
-            self.latest, wall_time = loop["latest"], loop["wall_time_s"]
+            wall_time = loop["wall_time_s"]
+            # a checkpoint of commit 38c59f2 or before (the scripts alone) kept only TD3's last actor loss
+            self.latest = loop.get("latest", {} if loop.get("actor_loss") is None else
+                                   {"losses/actor_loss": loop["actor_loss"]})
             remove_if_present(f"{self.dir}/{FINAL}", f"{self.dir}/{CHECKPOINT}.tmp")
             last_eval = self.eval_rows[-1] if self.eval_rows else None
             relog = {"eval/return_mean": last_eval[1]} if last_eval and last_eval[0] == self.start_step else {}
