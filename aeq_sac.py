@@ -1,9 +1,8 @@
 # AEQ-SAC: REDQ's SAC with N critics and G critic updates per environment step, whose critic target is the
 # ensemble mean penalised by the critics' standard deviation, scaled by how familiar the replayed transition is
 # (Gong et al., IJCAI-23, Eq. 11 with SAC's entropy term). REDQ, SAC and SAC20 run from this file too.
-# Read top to bottom: Args, make_env, the policy, the critic ensemble, the replay buffer with its counts (Eq. 10),
-# the target (Eq. 6-8, 11), the updates (Eq. 14), the training loop. The machinery no equation touches
-# (checkpoints, logs, the bias meter, the familiarity tracker) is imported from aeq_utils/.
+# Top to bottom: Args, env, policy, critics, replay buffer (Eq. 10), target (Eq. 6-8, 11), updates (Eq. 14), loop;
+# the machinery no equation touches (checkpoints, logs, the instruments) comes from aeq_utils/.
 import math
 import os
 import random
@@ -24,6 +23,7 @@ from aeq_utils.errors import UsageError
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp
 from aeq_utils.runs import Run
+
 
 @dataclass
 class Args:
@@ -109,7 +109,7 @@ class Args:
     """write `runs/{run_name}/checkpoint.pt` every this many environment steps and at the end (0: never)"""
     resume: str | None = None
     """continue the run in this folder from its checkpoint (other flags must match its args.json, except
-    --total-timesteps, which may grow)"""
+    --total-timesteps, which may grow, and --checkpoint-frequency, --save-model and --track/--wandb-*)"""
 
 
 SCRIPT = "aeq_sac"
@@ -213,10 +213,9 @@ def default_target_entropy(env_id, action_low, action_high):
     return TARGET_ENTROPY.get(name, -float(scale.size)) + float(np.log(scale).sum())
 
 
-
 # The stock critics' forward and backward, written out by hand in aeq_utils/kernels.py with fewer passes over the
-# activations (1.2x the training step on a CPU, benchmarks/speed.py; equal to `CriticEnsemble.layers` below up to
-# float rounding, tests/test_kernels.py). It only knows the stock architecture: set this to False when you change
+# activations (about 1.2x the critics' update on a CPU, docs/speed.md; equal to `CriticEnsemble.layers` below up to
+# float rounding, tests/test_ensemble.py). It only knows the stock architecture: set this to False when you change
 # `layers` (a LayerNorm, another activation), and autograd does the rest. Width and depth may change freely.
 FUSED_CRITIC = True
 
@@ -253,6 +252,7 @@ class CriticEnsemble(nn.Module):
         if self.fused:
             return ensemble_mlp(obs, actions, self.weights, self.biases)
         return self.layers(torch.cat([obs, actions], dim=-1)).squeeze(-1).T  # [N, B, 1] -> [B, N]
+
 
 class Batch(NamedTuple):
     obs: torch.Tensor
@@ -313,6 +313,7 @@ class ReplayBuffer:
         # the latest add k < num_added with k = index (mod capacity)
         added[filled] = indices[filled] + (self.num_added - 1 - indices[filled]) // self.capacity * self.capacity
         return added, self.counts[indices.to(self.device)].cpu(), int(self.max_count)
+
     def state_dict(self):
         # only the filled rows (copied: torch.save of a slice would write the whole storage)
         return {"rows": self.storage[: self.size].to("cpu", copy=True),
@@ -485,7 +486,6 @@ def evaluate(actor, env, episodes, device):
     return np.array(returns), np.array(lengths)
 
 
-
 def train(args: Args):
     run = Run(args, SCRIPT)  # runs/{run_name} (or the --resume folder, with its checkpoint)
     random.seed(args.seed)
@@ -512,7 +512,7 @@ def train(args: Args):
                 action = env.action_space.sample()
             else:
                 with torch.no_grad():
-                    action, _, _ = agent.actor.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                    action = agent.actor.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
                     action = action[0].cpu().numpy()
             obs, episode = step_env(env, obs, action, rb)
             run.log_episode(global_step, episode)

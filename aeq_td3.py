@@ -1,8 +1,7 @@
 # AEQ-TD3: TD3 whose critic target is the ensemble mean penalised by the critics' standard
 # deviation, scaled by how familiar the replayed transition is (Gong et al., IJCAI-23, Algorithm 1).
-# Read top to bottom: Args, make_env, the actor, the critic ensemble, the replay buffer with its counts (Eq. 10),
-# the target (Eq. 6-8, 11), the updates (Eq. 14), the training loop. The machinery no equation touches
-# (checkpoints, logs, the bias meter, the familiarity tracker) is imported from aeq_utils/.
+# Top to bottom: Args, env, actor, critics, replay buffer (Eq. 10), target (Eq. 6-8, 11), updates (Eq. 14), loop;
+# the machinery no equation touches (checkpoints, logs, the instruments) comes from aeq_utils/.
 import math
 import os
 import random
@@ -24,6 +23,7 @@ from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp
 from aeq_utils.runs import Run
 from aeq_utils.sim_state import get_sim_state, sim_state_size
+
 
 @dataclass
 class Args:
@@ -102,7 +102,8 @@ class Args:
     """write `runs/{run_name}/checkpoint.pt` every this many environment steps and at the end (0: never)"""
     resume: str | None = None
     """continue the run in this folder from its checkpoint (other flags must match its args.json, except
-    --total-timesteps, which may grow)"""
+    --total-timesteps, which may grow, and --checkpoint-frequency, --save-model and --track/--wandb-*)"""
+
 
 SCRIPT = "aeq_td3"
 STD_TARGETS = ("aeq", "nf", "rf")  # targets that need the ensemble's standard deviation
@@ -154,8 +155,8 @@ class Actor(nn.Module):
 
 
 # The stock critics' forward and backward, written out by hand in aeq_utils/kernels.py with fewer passes over the
-# activations (1.2x the training step on a CPU, benchmarks/speed.py; equal to `CriticEnsemble.layers` below up to
-# float rounding, tests/test_kernels.py). It only knows the stock architecture: set this to False when you change
+# activations (about 1.2x the critics' update on a CPU, docs/speed.md; equal to `CriticEnsemble.layers` below up to
+# float rounding, tests/test_ensemble.py). It only knows the stock architecture: set this to False when you change
 # `layers` (a LayerNorm, another activation), and autograd does the rest. Width and depth may change freely.
 FUSED_CRITIC = True
 
@@ -192,6 +193,7 @@ class CriticEnsemble(nn.Module):
         if self.fused:
             return ensemble_mlp(obs, actions, self.weights, self.biases)
         return self.layers(torch.cat([obs, actions], dim=-1)).squeeze(-1).T  # [N, B, 1] -> [B, N]
+
 
 class Batch(NamedTuple):
     obs: torch.Tensor
@@ -267,13 +269,14 @@ class ReplayBuffer:
         # the latest add k < num_added with k = index (mod capacity)
         added[filled] = indices[filled] + (self.num_added - 1 - indices[filled]) // self.capacity * self.capacity
         return added, self.counts[indices.to(self.device)].cpu(), int(self.max_count)
+
     def state_dict(self):
         # only the filled rows (copied: torch.save of a slice would write the whole storage)
         return {"rows": self.storage[: self.size].to("cpu", copy=True),
                 "counts": self.counts[: self.size].to("cpu", copy=True),
                 "max_count": self.max_count.to("cpu", copy=True), "ptr": self.ptr, "size": self.size,
-                "num_added": self.num_added,
-                "sim_states": None if self.sim_states is None else torch.from_numpy(self.sim_states[: self.size].copy())}
+                "num_added": self.num_added, "sim_states": None if self.sim_states is None
+                else torch.from_numpy(self.sim_states[: self.size].copy())}
 
     def load_state_dict(self, state):
         size = state["size"]
@@ -420,8 +423,6 @@ def evaluate(actor, env, episodes, device):
         returns.append(ret)
         lengths.append(length)
     return np.array(returns), np.array(lengths)
-
-
 
 
 def train(args: Args):

@@ -21,6 +21,7 @@ BIAS_HORIZON = 1000  # TD3's bias rollouts: until termination or this many steps
 BIAS_STATES_PER_EPISODE = 350  # REDQ's bias setting (n_mc_cutoff): the first 350 states of each episode
 BIAS_MAX_EPISODE_STEPS = 1000  # REDQ's max_ep_len: the episodes run on until termination or this many steps
 
+
 def bias_statistics(q, returns):
     """The bias.csv row (without the step) from each state's Q estimate and Monte-Carlo return."""
     bias = q - returns

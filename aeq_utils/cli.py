@@ -137,8 +137,8 @@ def resume_args(args, argv, script):
             given.run_name = old
             continue
         raise UsageError(f"--{f.name.replace('_', '-')} {new} contradicts the run's {old} (in {path}); a resumed run "
-                         "keeps its flags, except --total-timesteps, which may grow, and the flags that do not change the learning "
-                         f"({', '.join(flag(name) for name in FREE_ON_RESUME[1:])})")
+                         "keeps its flags, except --total-timesteps, which may grow, and the flags that do not change "
+                         f"the learning ({', '.join(flag(name) for name in FREE_ON_RESUME[1:])})")
     return given
 
 

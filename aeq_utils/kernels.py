@@ -5,7 +5,7 @@ ReLU layers, relu(x W1 + b1) -> relu(. W2 + b2) -> . W3 + b3 for N critics at on
 chain rule written out with fewer passes over the [N, B, hidden] activations, which take half the step's time on
 a CPU (benchmarks/speed.py): bias and ReLU in one in-place pass, ReLU's backward overwriting its gradient, the
 last layer's input gradient a broadcast product instead of a K = 1 matmul, and no gradient for `obs` or the
-weights unless asked for. Its gradients equal autograd's up to float rounding (tests/test_kernels.py).
+weights unless asked for. Its gradients equal autograd's up to float rounding (tests/test_ensemble.py).
 """
 import torch
 
