@@ -150,9 +150,49 @@ def test_earlier_transitions_end_higher_until_the_buffer_is_full():
     assert np.all(np.diff(late) > 0)
 
 
+def count_moments(capacity, batch, start, entry, t):
+    """E[c_i(t)] and Var[c_i(t)] from the sampling rule alone: each of the B draws at a sampling step u
+    (u >= start, entry <= u <= t) hits transition i independently with chance q_u = 1 / min(u + 1, C)."""
+    u = np.arange(max(entry, start), t + 1)
+    q = 1.0 / np.minimum(u + 1, capacity)
+    return batch * float(q.sum()), batch * float((q * (1 - q)).sum())
+
+
+def expected_ordering_verdict(moments, labels, runs):
+    """The verdict "earlier ... higher" must get when `moments` are the tracked transitions' count
+    moments at the compared steps: it stops holding at the first pair whose expected counts do not
+    decrease. Every decreasing pair here is at least 4 standard errors wide over `runs` runs, so the
+    3-SE verdict is predictable (a narrower gap is refused). F = (c - 1) / c_max shares c_max within
+    a step and c_max never falls, so comparing later steps for later transitions only widens a gap."""
+    for j in range(len(moments) - 1):
+        (m1, v1), (m2, v2) = moments[j], moments[j + 1]
+        if m1 <= m2 * (1 + 1e-9):
+            return f"stops holding ({labels[j]} vs {labels[j + 1]})"
+        assert (m1 - m2) / np.sqrt((v1 + v2) / runs) > 4, "a narrow gap: the verdict would depend on the draws"
+    return "holds"
+
+
+def expected_theorem1_verdicts(setting, runs):
+    """The five rows' verdicts for one Theorem 1 setting: Theorem 1 (0 <= F < 1, E[F] rising) and
+    the count's closed form hold; Fig. 4's orderings follow from count_moments. Returns (age, verdicts)."""
+    capacity, batch, start, steps = (setting[k] for k in ("capacity", "batch_size", "learning_starts", "steps"))
+    tracked = setting["tracked"]
+    labels = [str(i) for i in tracked]
+    last = [min(i + capacity - 1, steps - 1) for i in tracked]
+    age = min(end - i for i, end in zip(tracked, last)) // 2
+    at_end = [count_moments(capacity, batch, start, i, end) for i, end in zip(tracked, last)]
+    at_age = [count_moments(capacity, batch, start, i, i + age) for i in tracked]
+    return age, ["holds", "holds", "holds", expected_ordering_verdict(at_end, labels, runs),
+                 expected_ordering_verdict(at_age, labels, runs)]
+
+
 def test_command_line_prints_tables_and_writes_json_and_fig4(tmp_path):
     """`python -m theory --quick --json FILE --plots DIR`: all four tables, the same shape as the
-    full run, in text and JSON, and Fig. 4 as a PNG."""
+    full run, in text and JSON, and Fig. 4 as a PNG. The verdicts are the ones the claims must get:
+    Theorem 1 and 2 hold in every row, Fig. 4's orderings stop holding exactly where the closed-form
+    counts stop decreasing (once the buffer is full, or for transitions stored before sampling starts);
+    the Eq. 5 and Eq. 9 verdicts come from a fixed vocabulary here and are predicted row by row from
+    closed forms in test_theory_bias.py."""
     json_path, plot_dir = tmp_path / "theory.json", tmp_path / "plots"
     result = subprocess.run(
         [sys.executable, "-m", "theory", "--quick", "--json", str(json_path), "--plots", str(plot_dir)],
@@ -166,6 +206,18 @@ def test_command_line_prints_tables_and_writes_json_and_fig4(tmp_path):
     assert len(tables[0]["rows"]) == 5 * len(THEOREM1_SETTINGS)
     for table in tables:
         assert table["rows"] and all(set(row) == set(table["columns"]) for row in table["rows"])
-        verdicts = [c for c in table["columns"] if c.startswith("verdict")]
-        assert verdicts and all(row[c] for row in table["rows"] for c in verdicts)
+    theorem1, theorem2, eq5, eq9 = tables
+    for k, setting in enumerate(THEOREM1_SETTINGS):
+        quick = dict(setting, **{key: setting[key] // 5 for key in ("capacity", "steps", "learning_starts")},
+                     tracked=[i // 5 for i in setting["tracked"]])
+        rows = theorem1["rows"][5 * k:5 * k + 5]
+        assert all(row["capacity"] == quick["capacity"] and row["steps"] == quick["steps"] for row in rows)
+        age, verdicts = expected_theorem1_verdicts(quick, rows[0]["runs"])
+        assert rows[4]["claim"].endswith(f"at age {age}")
+        assert [row["verdict"] for row in rows] == verdicts, [row["claim"] for row in rows]
+    assert [row["verdict"] for row in theorem2["rows"]] == ["holds"] * len(theorem2["rows"])
+    for row in eq5["rows"]:
+        assert {row["verdict_max_min"], row["verdict_min_max"]} <= {"holds", "stops holding", "undecided"}
+    for row in eq9["rows"]:
+        assert row["verdict"] in ("holds", "stops holding (falls)", "undecided")
     assert (plot_dir / "fig4_familiarity.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
