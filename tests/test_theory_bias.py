@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import integrate, optimize, special, stats
 
 from theory.bias import (
     TARGETS,
@@ -14,6 +15,7 @@ from theory.bias import (
     update_bias,
     zero_bias_familiarity,
 )
+from theory.tables import ORDER_MARGIN, eq5_table, eq9_table
 
 # Known answers must lie within this many Monte-Carlo standard errors.
 Z = 4.0
@@ -136,17 +138,32 @@ def test_zero_bias_at_f0(n, a, sigma, beta_b, beta_s, seed):
     assert root.in_unit_interval == (0 <= root.familiarity < 1)
 
 
+def independent_f0(n, a, beta_b, beta_s, samples, seed):
+    """Theorem 2's F0 and its standard error from normal draws made here, independent of theory.bias:
+    the root in F of mean_k max_a (ebar_ka - (beta_b + beta_s F) std_ka), the sample mean and N - 1
+    std of N errors per action; the SE by the delta method (per-sample values at the root over the
+    slope beta_s mean std_{k, argmax})."""
+    errors = np.random.default_rng(seed).standard_normal((samples, a, n))
+    ebar, std = errors.mean(axis=2), errors.std(axis=2, ddof=1)
+    weight = optimize.brentq(lambda k: (ebar - k * std).max(axis=1).mean(), -20.0, 20.0, xtol=1e-12)
+    best = (ebar - weight * std).argmax(axis=1)
+    rows = np.arange(samples)
+    at_root = ebar[rows, best] - weight * std[rows, best]
+    slope = beta_s * std[rows, best].mean()
+    return (weight - beta_b) / beta_s, at_root.std(ddof=1) / np.sqrt(samples) / slope
+
+
 def test_f0_for_one_action_is_the_sample_statistics_ratio():
-    """Eq. 13 for one action is exact on the draws: F0 = (mean ebar - beta_b mean std) /
-    (beta_s mean std), with the means read from update_bias on the same seed; in expectation it is
-    -beta_b / beta_s, outside [0, 1): AEQ always underestimates a single action."""
-    n, samples = 4, 20_000
-    ebar = update_bias("mean", n, 1, 1.0, gamma=1.0, samples=samples).mean
-    std = ebar - update_bias("nf", n, 1, 1.0, beta_b=1.0, gamma=1.0, samples=samples).mean
-    root = zero_bias_familiarity(n, 1, 1.0, beta_b=0.3, beta_s=0.6, samples=samples)
-    assert root.familiarity == pytest.approx((ebar - 0.3 * std) / (0.6 * std), rel=1e-9)
+    """Theorem 2 with one action: E[Z_N](F) = gamma (E[ebar] - (beta_b + beta_s F) E[std]) is linear in
+    F, so F0 is the ratio (ebar - beta_b std) / (beta_s std) of the sample statistics (Eq. 13, exact);
+    E[ebar] = 0 makes it -beta_b / beta_s in expectation, outside [0, 1): AEQ always underestimates a
+    single action. F0 agrees with the root on independent draws made here."""
+    n, samples, beta_b, beta_s = 4, 20_000, 0.3, 0.6
+    root = zero_bias_familiarity(n, 1, 1.0, beta_b=beta_b, beta_s=beta_s, samples=samples)
+    f0, stderr = independent_f0(n, 1, beta_b, beta_s, samples, seed=2023)
+    assert abs(root.familiarity - f0) < Z * np.hypot(root.stderr, stderr)
     assert abs(root.familiarity + 0.5) < Z * root.stderr
-    assert root.eq13 == pytest.approx(-0.5)
+    assert root.eq13 == pytest.approx(-beta_b / beta_s)
     assert not root.in_unit_interval
 
 
@@ -156,13 +173,87 @@ def test_f0_does_not_depend_on_sigma():
         zero_bias_familiarity(10, 8, 3.0, samples=5000).familiarity, rel=1e-9)
 
 
+def expectation(cdf, low=-12.0, high=12.0):
+    """E[X] = int_0^inf (1 - G) dx - int_-inf^0 G dx for X with CDF G; beyond +-12 standard units the
+    tails of every variable here are below 1e-30."""
+    return (integrate.quad(lambda x: 1 - cdf(x), 0, high, limit=200)[0]
+            - integrate.quad(cdf, low, 0, limit=200)[0])
+
+
 def test_many_actions_move_f0_into_the_unit_interval():
-    """With N = 10 and beta_b = beta_s = 0.5, the max over actions raises F0 from -1 (one action)
-    through Eq. 13's bound (E[max of 16] / (sqrt(10) c4(10)) - 0.5) / 0.5 ~ 0.148 into [0, 1)."""
-    root = zero_bias_familiarity(10, 16, 1.0, samples=20_000)
-    assert root.eq13 == pytest.approx(eq13_zero_bias_familiarity(10, 16))
-    assert root.eq13 == pytest.approx(0.1483, abs=1e-3)
-    assert root.in_unit_interval and root.familiarity > root.eq13
+    """Theorem 2 and Eq. 13 with N = 10, 16 actions, beta_b = beta_s = 0.5: Eq. 13's bound is
+    (E[max of 16 N(0,1)] / (sqrt(10) c4(10)) - 0.5) / 0.5 ~ 0.148 (E[max] as the integral of its CDF
+    Phi^16, c4(n) = sqrt(2 / (n - 1)) Gamma(n / 2) / Gamma((n - 1) / 2)); the max over actions lifts
+    F0 from -1 (one action) past the bound into [0, 1). F0 agrees with the root on independent draws."""
+    n, a, samples = 10, 16, 20_000
+    root = zero_bias_familiarity(n, a, 1.0, samples=samples)
+    expected_max = expectation(lambda x: special.ndtr(x) ** a)
+    c4_ = np.sqrt(2 / (n - 1)) * np.exp(special.gammaln(n / 2) - special.gammaln((n - 1) / 2))
+    assert root.eq13 == pytest.approx((expected_max / (np.sqrt(n) * c4_) - 0.5) / 0.5, rel=1e-6)
+    f0, stderr = independent_f0(n, a, 0.5, 0.5, samples, seed=2023)
+    assert abs(root.familiarity - f0) < Z * np.hypot(root.stderr, stderr)
+    assert 0 <= root.eq13 < root.familiarity < 1 and root.in_unit_interval
+
+
+def clipped_double_q_bias(n_actions, printed_order):
+    """E[Z_2] / (gamma sigma) in closed form. TD3's max_a min(e1_a, e2_a): the min of two N(0,1) has
+    CDF 1 - (1 - Phi)^2, the max of A of those its A-th power; Eq. 5 as printed, min_i max_a e_ia: each
+    critic's max has CDF Phi^A, the min of two 1 - (1 - Phi^A)^2."""
+    if printed_order:
+        return expectation(lambda x: 1 - (1 - special.ndtr(x) ** n_actions) ** 2)
+    return expectation(lambda x: (1 - (1 - special.ndtr(x)) ** 2) ** n_actions)
+
+
+def test_eq5_table_verdicts_follow_the_closed_form():
+    """Eq. 5 (`python -m theory`'s table): each bias column lies within Z standard errors of
+    clipped_double_q_bias, and each verdict is that closed form's sign: "holds" where E[Z_2] < 0,
+    "stops holding" where the max over actions wins over the min (every row is decidable: |E[Z_2]|
+    exceeds 2 ORDER_MARGIN standard errors)."""
+    table = eq5_table(quick=True)
+    for row in table["rows"]:
+        for order, printed in (("max_min", False), ("min_max", True)):
+            bias = 0.99 * row["sigma"] * clipped_double_q_bias(row["actions"], printed)
+            se = row[f"se_{order}"]
+            assert abs(row[f"bias_{order}"] - bias) < Z * se, (row, order, bias)
+            assert abs(bias) > 2 * ORDER_MARGIN * se
+            assert row[f"verdict_{order}"] == ("holds" if bias < 0 else "stops holding"), (row, order, bias)
+
+
+def nf_bias(n_critics, n_actions, beta=0.5):
+    """E[Z_N] / (gamma sigma) of max_a (ebar_a - beta std_a) in closed form. For Gaussian errors the
+    sample mean ~ N(0, 1/N) and the sample std S ~ chi_{N-1} / sqrt(N - 1) are independent, so
+    Y_a = ebar_a - beta std_a has CDF G(y) = E_S[Phi(sqrt(N) (y + beta S))] and the max over A actions
+    G^A; the integral over S adaptively, the expectation on a fine grid of y (steps of 0.005)."""
+    df = n_critics - 1
+    y = np.linspace(-10.0, 10.0, 4001)
+    chi = stats.chi(df, scale=1 / np.sqrt(df))
+    cdf, _ = integrate.quad_vec(lambda s: special.ndtr(np.sqrt(n_critics) * (y + beta * s)) * chi.pdf(s),
+                                0.0, np.inf, epsabs=1e-10)
+    cdf = np.clip(cdf, 0.0, 1.0) ** n_actions
+    up, down = y >= 0, y <= 0  # E[X] = int_0^inf (1 - G^A) dy - int_-inf^0 G^A dy
+    return float(integrate.trapezoid(1 - cdf[up], y[up]) - integrate.trapezoid(cdf[down], y[down]))
+
+
+def test_nf_closed_form_with_one_action_is_c4():
+    """nf_bias's integrals reproduce the known one-action answer -beta c4(N) (Eq. 8)."""
+    for n in (2, 10):
+        assert nf_bias(n, 1) == pytest.approx(-0.5 * c4(n), abs=1e-6)
+
+
+def test_eq9_table_verdicts_follow_the_closed_form():
+    """Eq. 9 (`python -m theory`'s table): with a constant beta the bias is gamma sigma nf_bias (every
+    operator is positively homogeneous), so as sigma shrinks 1 -> 0.1 it rises by -0.9 gamma nf_bias:
+    "holds" exactly where nf_bias < 0 (one action: -beta c4(N)), "stops holding (falls)" where the max
+    over actions makes it positive. Each row is decidable (|rise| > 2 tolerances), its sigma = 1 column
+    lies within 2 tolerances (about 5 standard errors) of the closed form, and the sigma = 0.1 column
+    is a tenth of it (the same draws)."""
+    table = eq9_table(quick=True)
+    for row in table["rows"]:
+        bias = 0.99 * nf_bias(row["N"], row["actions"], row["beta"])
+        assert abs(row["bias_sigma_1"] - bias) < 2 * row["tolerance"], (row, bias)
+        assert row["bias_sigma_0.1"] == pytest.approx(0.1 * row["bias_sigma_1"], rel=1e-6)
+        assert abs(0.9 * bias) > 2 * row["tolerance"]
+        assert row["verdict"] == ("holds" if bias < 0 else "stops holding (falls)"), (row, bias)
 
 
 def test_std_targets_need_two_critics():
