@@ -11,6 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from scipy import stats
 
 MODES = ["aeq", "nf", "rf", "min", "mean", "redq"]
 
@@ -76,19 +77,24 @@ def test_familiarity_shape_b_or_b1_gives_same_b_result(algo, mode):
     torch.testing.assert_close(flat, column)
 
 
-def test_rf_draws_f_in_0_1_per_row(algo):
-    batch = 4000
+def test_rf_draws_f_uniform_on_0_1_per_row(algo):
+    """Table 3's RF ablation: F ~ U(0, 1] drawn per row inside Eq. 11, not the given familiarity. With
+    next_q known, target = mean - (beta_b + beta_s F) sigma gives back F = ((mean - target) / sigma -
+    beta_b) / beta_s for each of 20000 rows, and a Kolmogorov-Smirnov test against U(0, 1) must not
+    reject it (p > 1e-3; the seed is fixed, so the test cannot flake). Its power: F from U(0, 0.95],
+    0.05 away in the KS distance, has p ~ 2 exp(-2 n 0.05^2) ~ 1e-43 here; the same test on 0.95 F,
+    such a sample, must reject (p < 1e-9). One F per call instead of per row, or F from the given
+    familiarity (all zeros), is rejected too."""
+    batch = 20_000
     torch.manual_seed(0)
     q = random_q(batch, 5)
     beta_b, beta_s = 0.2, 0.6
     mean, std = np_mean_std(q)
     out = algo.ensemble_target(q, torch.zeros(batch), "rf", beta_b, beta_s).numpy().astype(np.float64)
-    # the result lies in [mean - (beta_b + beta_s) std, mean - beta_b std): F in (0, 1]
-    implied_f = (mean - beta_b * std - out) / (beta_s * std)
-    assert implied_f.min() > -1e-4 and implied_f.max() <= 1 + 1e-4
-    # drawn per row, uniformly, and not from the given familiarity (all zeros here)
-    assert abs(implied_f.mean() - 0.5) < 0.03
-    assert abs(implied_f.std() - 1 / math.sqrt(12)) < 0.03
+    implied_f = ((mean - out) / std - beta_b) / beta_s
+    assert implied_f.min() > -1e-4 and implied_f.max() <= 1 + 1e-4  # F in (0, 1], up to float32 rounding
+    assert stats.kstest(implied_f, "uniform").pvalue > 1e-3
+    assert stats.kstest(0.95 * implied_f, "uniform").pvalue < 1e-9
     # a fresh draw at each call
     again = algo.ensemble_target(q, torch.zeros(batch), "rf", beta_b, beta_s).numpy()
     assert not np.allclose(out, again)
