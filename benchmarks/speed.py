@@ -25,7 +25,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import aeq_sac  # noqa: E402
 import aeq_td3  # noqa: E402
-from aeq_td3 import Actor, Args, Batch, ReplayBuffer, ensemble_target, make_env, step_env  # noqa: E402
+from aeq_td3 import Actor, Args, Batch, ReplayBuffer, make_env, step_env  # noqa: E402
 
 ENV_ID = "HalfCheetah-v5"
 SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
@@ -45,6 +45,37 @@ class LoopCritic(nn.Module):
     def forward(self, obs, actions):
         x = F.relu(self.l1(torch.cat([obs, actions], dim=-1)))
         return self.l3(F.relu(self.l2(x))).squeeze(-1)
+
+
+def loop_target(q_list, familiarity, mode, beta_b, beta_s, num_min=2):
+    """The baseline's own target from a Python list of the N target critics' outputs ([B] each), written out
+    as per-critic code computes it rather than with the scripts' ensemble_target, so that agreement of the two
+    is evidence about the target: the mean as a sum over the list / N, the N - 1 sample std from the squared
+    deviations, the min as a running elementwise minimum, REDQ's min over a random subset of num_min critics.
+    The random draws are those of ensemble_target, in the same order: one randperm(N) per call for REDQ, one
+    uniform per row for RF's F = 1 - U, so that both see the same numbers."""
+    n = len(q_list)
+    if mode in ("min", "redq"):
+        if mode == "redq":
+            subset = torch.randperm(n, device=q_list[0].device)[:num_min].tolist()
+            q_list = [q_list[i] for i in subset]
+        smallest = q_list[0]
+        for q in q_list[1:]:
+            smallest = torch.minimum(smallest, q)
+        return smallest
+    mean = sum(q_list) / n
+    if mode == "mean":
+        return mean
+    sigma = torch.sqrt(sum((q - mean) ** 2 for q in q_list) / (n - 1))
+    if mode == "nf":
+        return mean - beta_b * sigma
+    if mode == "aeq":
+        f = familiarity.reshape(-1)
+    elif mode == "rf":
+        f = 1.0 - torch.rand(mean.shape, dtype=mean.dtype, device=mean.device)
+    else:
+        raise ValueError(f"unknown target mode {mode!r}")
+    return mean - (beta_b + beta_s * f) * sigma
 
 
 def loop_critic_step(critics, optimizers, data, next_q, target_value, next_q_value):
@@ -94,9 +125,10 @@ class LoopAEQTD3:
             noise = (torch.randn_like(data.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
             next_actions = self.actor_target(data.next_obs) + noise * self.actor_target.action_scale
             next_actions = next_actions.clamp(self.action_low, self.action_high)
-            next_q = torch.stack([t(data.next_obs, next_actions) for t in self.critic_targets], dim=1)  # [B, N]
-            target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
-                                           args.num_min)
+            next_q_list = [t(data.next_obs, next_actions) for t in self.critic_targets]
+            target_value = loop_target(next_q_list, data.familiarity, args.q_target, args.beta_b, args.beta_s,
+                                       args.num_min)
+            next_q = torch.stack(next_q_list, dim=1)  # [B, N], for the statistics
             next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * target_value
         return loop_critic_step(self.critics, self.critic_optimizers, data, next_q, target_value, next_q_value)
 
@@ -144,9 +176,10 @@ class LoopAEQSAC:
         alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
             next_actions, next_log_prob, _ = self.actor.get_action(data.next_obs)
-            next_q = torch.stack([t(data.next_obs, next_actions) for t in self.critic_targets], dim=1)  # [B, N]
-            target_value = ensemble_target(next_q, data.familiarity, args.q_target, args.beta_b, args.beta_s,
-                                           args.num_min)
+            next_q_list = [t(data.next_obs, next_actions) for t in self.critic_targets]
+            target_value = loop_target(next_q_list, data.familiarity, args.q_target, args.beta_b, args.beta_s,
+                                       args.num_min)
+            next_q = torch.stack(next_q_list, dim=1)  # [B, N], for the statistics
             next_q_value = data.rewards + args.gamma * (1.0 - data.dones) * (target_value - alpha * next_log_prob)
         return loop_critic_step(self.critics, self.critic_optimizers, data, next_q, target_value, next_q_value)
 

@@ -10,7 +10,7 @@ import torch
 import aeq_td3
 import aeq_sac
 from benchmarks.speed import (LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble,
-                              sac_learning_step)
+                              loop_target, sac_learning_step)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,15 +24,17 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("num_q,q_target", [(2, "aeq"), (10, "aeq"), (3, "nf"), (4, "min")])
+@pytest.mark.parametrize("num_q,q_target", [(2, "aeq"), (10, "aeq"), (3, "nf"), (4, "min"), (5, "mean"),
+                                            (5, "rf"), (6, "redq")])
 def test_loop_matches_ensemble(num_q, q_target):
-    # targets, losses, and every parameter after one update_critics / update_actor / update_targets
+    # targets, losses, and every parameter after one update_critics / update_actor / update_targets; the loop
+    # baseline computes its target on its own (loop_target), so agreement checks the scripts' ensemble_target
     diffs = compare_updates(num_q=num_q, q_target=q_target, batch_size=64)
     assert max(diffs.values()) < 1e-5
     assert {"losses/qf_loss", "actor_loss", "qf", "qf_target", "actor", "actor_target"} <= diffs.keys()
 
 
-@pytest.mark.parametrize("num_q,q_target", [(10, "aeq"), (3, "redq")])
+@pytest.mark.parametrize("num_q,q_target", [(10, "aeq"), (3, "redq"), (4, "rf")])
 def test_sac_loop_matches_ensemble(num_q, q_target):
     # 3 G-updates then one more of each: statistics, log alpha, and every parameter of both agents
     diffs = compare_sac_updates(num_q=num_q, q_target=q_target, batch_size=64)
@@ -95,6 +97,21 @@ def test_check_detects_a_difference():
     assert not torch.allclose(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
     copy_loop_to_ensemble(loop, ens)
     torch.testing.assert_close(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
+
+
+def test_loop_target_by_hand():
+    """The baseline's own target against numbers worked out by hand: q = (1, 2, 6) has mean 3, N - 1 std
+    sqrt((4 + 1 + 9) / 2) = sqrt(7) and min 1."""
+    q_list = [torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([6.0])]
+    f = torch.tensor([0.5])
+    root7 = np.sqrt(7.0)
+    expected = {"mean": 3.0, "min": 1.0, "nf": 3.0 - 0.4 * root7, "aeq": 3.0 - (0.4 + 0.2 * 0.5) * root7}
+    for mode, value in expected.items():
+        assert loop_target(q_list, f, mode, 0.4, 0.2).item() == pytest.approx(value, rel=1e-6), mode
+    assert loop_target(q_list, f, "redq", 0.4, 0.2, num_min=3).item() == 1.0
+    torch.manual_seed(0)
+    rf = loop_target(q_list, f, "rf", 0.4, 0.2).item()
+    assert 3.0 - 0.6 * root7 - 1e-6 <= rf < 3.0 - 0.4 * root7
 
 
 def test_speed_smoke(tmp_path):
