@@ -550,12 +550,16 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
 
     print(f"machine: {machine()}, device {device}")
+    checks = []  # the largest differences the agreement checks found, written to the JSON
     for n in args.num_q:  # the ratio must compare equal work: raises if the two disagree
-        compare_updates(num_q=n, q_target=td3_target(n), device=device)
+        diffs = compare_updates(num_q=n, q_target=td3_target(n), device=device)
+        checks.append({"agent": "td3", "num_q": n, "q_target": td3_target(n), "diffs": diffs})
     print(f"check: LoopAEQTD3 and AEQTD3 agree (targets, losses, weights after one update) for N in {args.num_q}")
 
     for n in args.sac_num_q:
-        compare_sac_updates(num_q=n, q_target="aeq" if n > 1 else "mean", device=device)
+        q_target = "aeq" if n > 1 else "mean"
+        diffs = compare_sac_updates(num_q=n, q_target=q_target, device=device)
+        checks.append({"agent": "sac", "num_q": n, "q_target": q_target, "diffs": diffs})
     if args.sac_num_q:
         print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
 
@@ -597,7 +601,7 @@ def main(argv=None):
                 "loop_roofline": roofline(block[1], flops[j], peak_all[n])}
 
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
-               "sps": [], "sac": [], "sample": []}
+               "checks": checks, "sps": [], "sac": [], "sample": []}
     print(f"\nmachine: {machine()}, {elapsed:.0f} s of interleaved rounds")
     if runners:
         print(f"\nAEQ-TD3: learning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "

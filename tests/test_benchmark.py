@@ -115,12 +115,16 @@ def test_loop_target_by_hand():
 
 
 def test_speed_smoke(tmp_path):
+    """benchmarks/speed.py runs end to end and writes every table; its agreement checks ran for each
+    configuration and found the loop baselines and the ensembles equal. No timing is asserted: one round of
+    3 steps measures nothing, timings belong in the benchmark's output."""
     out = tmp_path / "speed.json"
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
            "--prefill", "300", "--buffer-size", "1000", "--sample-calls", "5", "--sample-rounds", "1",
            "--threads", "1", "--device", "cpu", "--sac-utd", "2", "--sac-steps", "1", "--json", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "check: LoopAEQTD3 and AEQTD3 agree" in res.stdout and "check: LoopAEQSAC and AEQSAC agree" in res.stdout
     assert "| N | ensemble SPS | loop SPS | ensemble / loop |" in res.stdout
     assert "| 2 |" in res.stdout and "| 10 |" in res.stdout
     assert "| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |" in res.stdout
@@ -128,9 +132,18 @@ def test_speed_smoke(tmp_path):
         assert f"| {name} |" in res.stdout
     assert "ReplayBuffer.sample(256)" in res.stdout
     data = json.loads(out.read_text())
-    assert [row["num_q"] for row in data["sps"]] == [2, 10]
-    assert [row["num_q"] for row in data["sac"]] == [10]
-    for row in data["sps"] + data["sac"]:
-        assert row["ensemble_sps"] > 0 and row["loop_sps"] > 0
-        assert row["matmul_gflop_per_step"] > 0 and row["bmm_peak_gflops"] > 0
-        assert 0 < row["ensemble_roofline"]["fraction_of_limit"] < 2  # below 1 but for noise: a step is more than matmuls
+    assert [(c["agent"], c["num_q"], c["q_target"]) for c in data["checks"]] == [
+        ("td3", 2, "min"), ("td3", 10, "aeq"), ("sac", 10, "aeq")]
+    for check in data["checks"]:
+        expected = {"losses/qf_loss", "qf", "qf_target", "actor"}
+        expected |= {"actor_loss", "actor_target"} if check["agent"] == "td3" else {"losses/alpha_loss", "log_alpha"}
+        assert expected <= check["diffs"].keys(), check
+        assert max(check["diffs"].values()) < 1e-4, check
+    assert [(row["num_q"], row["q_target"]) for row in data["sps"]] == [(2, "min"), (10, "aeq")]
+    assert [(row["num_q"], row["utd_ratio"]) for row in data["sac"]] == [(10, 2)]
+    for row in data["sps"] + data["sac"]:  # one timed round each, and the matmul count of a step
+        assert len(row["ensemble_all"]) == len(row["loop_all"]) == len(row["bmm_peak_all"]) == 1
+        assert row["matmul_gflop_per_step"] > 0
+    assert [row["method"] for row in data["sample"]] == [
+        "ReplayBuffer.sample(256)", "sample with max over all stored counts, O(size)"]
+    assert all(sorted(map(int, row["us"])) == [10_000, 100_000, 1_000_000] for row in data["sample"])
