@@ -127,8 +127,16 @@ def test_redq_with_all_critics_is_min(algo):
     close(algo.ensemble_target(q, torch.zeros(20), "redq", 0.5, 0.5, 5), q.numpy().min(axis=1))
 
 
+def test_redq_default_subset_is_two_critics(algo):
+    """Without num_min, REDQ takes the min over M = 2 critics (REDQ's and Table 3's M)."""
+    q = random_q(64, 6)
+    torch.manual_seed(0)
+    for _ in range(20):
+        assert len(redq_subsets(q, algo.ensemble_target(q, torch.zeros(64), "redq", 0.5, 0.5), 2)) == 1
+
+
 def test_unknown_mode_raises(algo):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="median"):  # the message names the mode
         algo.ensemble_target(random_q(4, 3), torch.zeros(4), "median", 0.5, 0.5)
 
 
