@@ -1,5 +1,6 @@
 """CriticEnsemble (shared by every script) and AEQ-TD3's updates (TD3 only, further down)."""
 import copy
+import itertools
 import math
 
 import numpy as np
@@ -303,3 +304,101 @@ def test_one_adam_step_on_critic_i_leaves_other_critics_unchanged(td3):
                 assert not torch.equal(p[j], p0[j])
             else:
                 assert torch.equal(p[j].detach(), p0[j])
+
+
+def test_target_actions_are_clamped_to_both_bounds(td3):
+    """TD3's a' = clip(pi'(s') + noise, low, high): with a saturated target actor (pi'(s') on the bounds) about
+    half of the noisy actions leave the box on either side, and each must be put back on the bound it crossed."""
+    agent = make_agent(td3, q_target="mean", policy_noise=0.5, noise_clip=0.5)
+    low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
+
+    class SaturatedActor(nn.Module):  # pi'(s') on the lower or upper bound, by the sign of s'
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("action_scale", (high - low) / 2)
+
+        def forward(self, obs):
+            return torch.where(obs[:, :ACT_DIM] > 0, high, low)
+
+    agent.actor_target = SaturatedActor()
+    data = make_batch(td3, batch=256)
+    seen, forward = [], agent.qf_target.forward
+
+    def recording_forward(obs, actions):
+        seen.append(actions.detach().clone())
+        return forward(obs, actions)
+
+    agent.qf_target.forward = recording_forward
+    agent.update_critics(data)
+    next_actions = seen[0]
+    assert torch.all(next_actions >= low) and torch.all(next_actions <= high)
+    for d in range(ACT_DIM):  # clamped rows land exactly on the bound
+        assert (next_actions[:, d] == low[d]).sum() > 10 and (next_actions[:, d] == high[d]).sum() > 10
+
+
+def hand_next_q(agent, data):
+    """The target critics at a' = clip(pi'(s')) (policy_noise = 0), float64, [B, N]."""
+    with torch.no_grad():
+        low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
+        next_actions = torch.max(torch.min(agent.actor_target(data.next_obs), high), low)
+        return agent.qf_target(data.next_obs, next_actions).double()
+
+
+@pytest.mark.parametrize("num_q, mode", [(1, "mean"), (2, "min"), (4, "aeq")])
+def test_update_critics_statistics(td3, num_q, mode):
+    """The statistics update_critics returns (logged at every update; aeq/penalty is Fig. 5's penalty term),
+    against hand computations on the batch: the loss is each critic's own MSE to y, summed over the critics;
+    qf_values the mean online Q; ensemble_mean_q the mean of Qbar (Eq. 6); uncertainty the mean N - 1 std
+    (Eq. 7; 0 for one critic); familiarity the batch's mean F; penalty the mean of Qbar minus the target."""
+    agent = make_agent(td3, q_target=mode, num_q=num_q)
+    perturb(agent.qf)
+    perturb(agent.actor_target, seed=2)
+    data = make_batch(td3)
+    next_q = hand_next_q(agent, data)
+    with torch.no_grad():
+        q = agent.qf(data.obs, data.actions).double()
+    mean = next_q.mean(dim=1)
+    std = next_q.std(dim=1) if num_q > 1 else torch.zeros_like(mean)
+    f = data.familiarity.double()
+    target = {"mean": mean, "min": next_q.min(dim=1).values,
+              "aeq": mean - (agent.args.beta_b + agent.args.beta_s * f) * std}[mode]
+    y = data.rewards.double() + agent.args.gamma * (1 - data.dones.double()) * target
+    expected = {
+        "losses/qf_loss": ((q - y[:, None]) ** 2).mean(dim=0).sum(),
+        "losses/qf_values": q.mean(),
+        "aeq/ensemble_mean_q": mean.mean(),
+        "aeq/uncertainty": std.mean(),
+        "aeq/familiarity": f.mean(),
+        "aeq/penalty": (mean - target).mean(),
+    }
+    stats = agent.update_critics(data)
+    assert stats.keys() == expected.keys()
+    for key, value in expected.items():
+        assert float(stats[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6), key
+
+
+def is_proportional(actual, expected):
+    a = torch.cat([t.reshape(-1).double() for t in actual])
+    e = torch.cat([t.reshape(-1).double() for t in expected])
+    c = float(a @ e / (e @ e))
+    return c > 0 and torch.allclose(a, c * e, rtol=1e-4, atol=1e-6 * float(a.abs().max()))
+
+
+def test_update_critics_redq_takes_the_min_over_num_min_critics(td3):
+    """REDQ's target in update_critics: the min over one random subset of --num-min critics, the same for every
+    row. Of all 31 non-empty subsets of the 5 target critics, the critics' gradient matches the hand y of exactly
+    one, and it has num_min = 3 members (not REDQ's default 2, not all 5)."""
+    n, m = 5, 3
+    agent = make_agent(td3, q_target="redq", num_q=n, num_min=m)
+    perturb(agent.qf)
+    data = make_batch(td3)
+    # target critics whose minimum falls on each critic in some rows, so that different subsets give different y
+    next_q = torch.randn(len(data.rewards), n, generator=torch.Generator().manual_seed(4))
+    agent.qf_target.forward = lambda obs, actions: next_q
+    bootstrap = agent.args.gamma * (1 - data.dones.double())
+    expected = {s: hand_critic_grads(agent.qf, data, data.rewards.double() + bootstrap * next_q[:, list(s)].min(dim=1).values.double())
+                for k in range(1, n + 1) for s in itertools.combinations(range(n), k)}
+    grads = capture_step_grads(agent.q_optimizer, list(agent.qf.parameters()))
+    agent.update_critics(data)
+    matches = [s for s, e in expected.items() if is_proportional(grads[0], e)]
+    assert len(matches) == 1 and len(matches[0]) == m, matches
