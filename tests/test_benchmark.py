@@ -10,7 +10,7 @@ import torch
 import aeq_td3
 import aeq_sac
 from benchmarks.speed import (LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble,
-                              sac_learning_step)
+                              loop_target, sac_learning_step)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,15 +24,17 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("num_q,q_target", [(2, "aeq"), (10, "aeq"), (3, "nf"), (4, "min")])
+@pytest.mark.parametrize("num_q,q_target", [(2, "aeq"), (10, "aeq"), (3, "nf"), (4, "min"), (5, "mean"),
+                                            (5, "rf"), (6, "redq")])
 def test_loop_matches_ensemble(num_q, q_target):
-    # targets, losses, and every parameter after one update_critics / update_actor / update_targets
+    # targets, losses, and every parameter after one update_critics / update_actor / update_targets; the loop
+    # baseline computes its target on its own (loop_target), so agreement checks the scripts' ensemble_target
     diffs = compare_updates(num_q=num_q, q_target=q_target, batch_size=64)
     assert max(diffs.values()) < 1e-5
     assert {"losses/qf_loss", "actor_loss", "qf", "qf_target", "actor", "actor_target"} <= diffs.keys()
 
 
-@pytest.mark.parametrize("num_q,q_target", [(10, "aeq"), (3, "redq")])
+@pytest.mark.parametrize("num_q,q_target", [(10, "aeq"), (3, "redq"), (4, "rf")])
 def test_sac_loop_matches_ensemble(num_q, q_target):
     # 3 G-updates then one more of each: statistics, log alpha, and every parameter of both agents
     diffs = compare_sac_updates(num_q=num_q, q_target=q_target, batch_size=64)
@@ -97,13 +99,32 @@ def test_check_detects_a_difference():
     torch.testing.assert_close(ens.qf(obs, act), torch.stack([c(obs, act) for c in loop.critics], 1))
 
 
+def test_loop_target_by_hand():
+    """The baseline's own target against numbers worked out by hand: q = (1, 2, 6) has mean 3, N - 1 std
+    sqrt((4 + 1 + 9) / 2) = sqrt(7) and min 1."""
+    q_list = [torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([6.0])]
+    f = torch.tensor([0.5])
+    root7 = np.sqrt(7.0)
+    expected = {"mean": 3.0, "min": 1.0, "nf": 3.0 - 0.4 * root7, "aeq": 3.0 - (0.4 + 0.2 * 0.5) * root7}
+    for mode, value in expected.items():
+        assert loop_target(q_list, f, mode, 0.4, 0.2).item() == pytest.approx(value, rel=1e-6), mode
+    assert loop_target(q_list, f, "redq", 0.4, 0.2, num_min=3).item() == 1.0
+    torch.manual_seed(0)
+    rf = loop_target(q_list, f, "rf", 0.4, 0.2).item()
+    assert 3.0 - 0.6 * root7 - 1e-6 <= rf < 3.0 - 0.4 * root7
+
+
 def test_speed_smoke(tmp_path):
+    """benchmarks/speed.py runs end to end and writes every table; its agreement checks ran for each
+    configuration and found the loop baselines and the ensembles equal. No timing is asserted: one round of
+    3 steps measures nothing, timings belong in the benchmark's output."""
     out = tmp_path / "speed.json"
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
            "--prefill", "300", "--buffer-size", "1000", "--sample-calls", "5", "--sample-rounds", "1",
            "--threads", "1", "--device", "cpu", "--sac-utd", "2", "--sac-steps", "1", "--json", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "check: LoopAEQTD3 and AEQTD3 agree" in res.stdout and "check: LoopAEQSAC and AEQSAC agree" in res.stdout
     assert "| N | ensemble SPS | loop SPS | ensemble / loop |" in res.stdout
     assert "| 2 |" in res.stdout and "| 10 |" in res.stdout
     assert "| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |" in res.stdout
@@ -111,9 +132,18 @@ def test_speed_smoke(tmp_path):
         assert f"| {name} |" in res.stdout
     assert "ReplayBuffer.sample(256)" in res.stdout
     data = json.loads(out.read_text())
-    assert [row["num_q"] for row in data["sps"]] == [2, 10]
-    assert [row["num_q"] for row in data["sac"]] == [10]
-    for row in data["sps"] + data["sac"]:
-        assert row["ensemble_sps"] > 0 and row["loop_sps"] > 0
-        assert row["matmul_gflop_per_step"] > 0 and row["bmm_peak_gflops"] > 0
-        assert 0 < row["ensemble_roofline"]["fraction_of_limit"] < 2  # below 1 but for noise: a step is more than matmuls
+    assert [(c["agent"], c["num_q"], c["q_target"]) for c in data["checks"]] == [
+        ("td3", 2, "min"), ("td3", 10, "aeq"), ("sac", 10, "aeq")]
+    for check in data["checks"]:
+        expected = {"losses/qf_loss", "qf", "qf_target", "actor"}
+        expected |= {"actor_loss", "actor_target"} if check["agent"] == "td3" else {"losses/alpha_loss", "log_alpha"}
+        assert expected <= check["diffs"].keys(), check
+        assert max(check["diffs"].values()) < 1e-4, check
+    assert [(row["num_q"], row["q_target"]) for row in data["sps"]] == [(2, "min"), (10, "aeq")]
+    assert [(row["num_q"], row["utd_ratio"]) for row in data["sac"]] == [(10, 2)]
+    for row in data["sps"] + data["sac"]:  # one timed round each, and the matmul count of a step
+        assert len(row["ensemble_all"]) == len(row["loop_all"]) == len(row["bmm_peak_all"]) == 1
+        assert row["matmul_gflop_per_step"] > 0
+    assert [row["method"] for row in data["sample"]] == [
+        "ReplayBuffer.sample(256)", "sample with max over all stored counts, O(size)"]
+    assert all(sorted(map(int, row["us"])) == [10_000, 100_000, 1_000_000] for row in data["sample"])
