@@ -32,6 +32,10 @@ import aeq_td3  # noqa: E402
 from aeq_td3 import Actor, Args, Batch, ReplayBuffer  # noqa: E402
 
 ENV_ID = "HalfCheetah-v5"
+# what the timed runs read: the wall clock, or with --clock cpu this process's CPU time, which on a machine shared
+# with other jobs counts only this process's work (with --threads 1, one core's)
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = CLOCK["wall"]
 SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
 STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
              "aeq/familiarity", "aeq/penalty")
@@ -368,7 +372,7 @@ class Runner:
         """`steps` learning-phase steps of aeq_td3.train (act, env step, sample, updates), minus logging.
         Returns steps per second."""
         agent, args, device = self.agent, self.args, self.device
-        start = time.perf_counter()
+        start = clock()
         for _ in range(steps):
             with torch.no_grad():
                 action = agent.actor(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])[0]
@@ -383,7 +387,7 @@ class Runner:
             self.step += 1
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return steps / (time.perf_counter() - start)
+        return steps / (clock() - start)
 
 
 class SACRunner:
@@ -410,7 +414,7 @@ class SACRunner:
         """`steps` learning-phase environment steps of aeq_sac.train (act, env step, G updates), minus logging.
         Returns environment steps per second."""
         agent, args, device = self.agent, self.args, self.device
-        start = time.perf_counter()
+        start = clock()
         for _ in range(steps):
             with torch.no_grad():
                 obs = torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None]
@@ -419,7 +423,7 @@ class SACRunner:
             sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return steps / (time.perf_counter() - start)
+        return steps / (clock() - start)
 
 
 def matmul_flops(fn):
@@ -443,11 +447,11 @@ class BmmPeak:
 
     def __call__(self):
         self.sync()
-        start = time.perf_counter()
+        start = clock()
         for _ in range(self.calls):
             torch.bmm(self.a, self.w, out=self.out)
         self.sync()
-        return self.calls * self.flops / (time.perf_counter() - start) / 1e9
+        return self.calls * self.flops / (clock() - start) / 1e9
 
 
 def roofline(sps_rounds, flops_per_step, peak_rounds):
@@ -563,11 +567,15 @@ def main(argv=None):
     # whenever the other core is busy and the timings swing by 3x: use --threads 1 there
     p.add_argument("--threads", type=int, default=0,
                    help="torch.set_num_threads; 0 (default): torch's own choice, as in training; 1 on a busy machine")
+    p.add_argument("--clock", choices=sorted(CLOCK), default="wall",
+                   help="time by the wall clock, or by this process's CPU time (steadier beside other jobs)")
     p.add_argument("--against", metavar="REV", help="also time the ensemble rows of the scripts at this git revision "
                    "in the same interleaved rounds (a refactor's old code against the new)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = p.parse_args(argv)
+    global clock
+    clock = CLOCK[args.clock]
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -248,10 +248,8 @@ def test_done_rows_do_not_bootstrap(td3):
         torch.testing.assert_close(g1, g2)
 
 
-def test_target_policy_smoothing_is_clipped_and_scaled(td3):
-    noise_clip = 0.2
-    agent = make_agent(td3, q_target="mean", policy_noise=0.5, noise_clip=noise_clip)
-    data = make_batch(td3, batch=512)
+def target_actions_of_one_update(agent, data):
+    """The actions a' at which update_critics evaluates the target critics."""
     seen, forward = [], agent.qf_target.forward
 
     def recording_forward(obs, actions):
@@ -261,7 +259,14 @@ def test_target_policy_smoothing_is_clipped_and_scaled(td3):
     agent.qf_target.forward = recording_forward
     agent.update_critics(data)
     assert len(seen) == 1
-    next_actions = seen[0]
+    return seen[0]
+
+
+def test_target_policy_smoothing_is_clipped_and_scaled(td3):
+    noise_clip = 0.2
+    agent = make_agent(td3, q_target="mean", policy_noise=0.5, noise_clip=noise_clip)
+    data = make_batch(td3, batch=512)
+    next_actions = target_actions_of_one_update(agent, data)
     low, high = torch.as_tensor(LOW), torch.as_tensor(HIGH)
     with torch.no_grad():
         pi = agent.actor_target(data.next_obs)
@@ -354,15 +359,7 @@ def test_target_actions_are_clamped_to_both_bounds(td3):
 
     agent.actor_target = SaturatedActor()
     data = make_batch(td3, batch=256)
-    seen, forward = [], agent.qf_target.forward
-
-    def recording_forward(obs, actions):
-        seen.append(actions.detach().clone())
-        return forward(obs, actions)
-
-    agent.qf_target.forward = recording_forward
-    agent.update_critics(data)
-    next_actions = seen[0]
+    next_actions = target_actions_of_one_update(agent, data)
     assert torch.all(next_actions >= low) and torch.all(next_actions <= high)
     for d in range(ACT_DIM):  # clamped rows land exactly on the bound
         assert (next_actions[:, d] == low[d]).sum() > 10 and (next_actions[:, d] == high[d]).sum() > 10
