@@ -677,9 +677,9 @@ def counts_against_theory(groups):
     found = {}
     for g in groups:
         tracked = [r for r in g.counted if "familiarity" in r.optional]
-        if not tracked:
-            continue
         c = g.config
+        if not tracked or not all(k in c for k in ("batch_size", "buffer_size", "learning_starts", "total_timesteps")):
+            continue  # a folder whose args.json lacks the buffer's settings (not written by the scripts)
         draws, total = int(c["batch_size"]) * int(c.get("utd_ratio", 1)), int(c["total_timesteps"])
         counts = defaultdict(list)
         for run in tracked:

@@ -76,9 +76,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # aeq_utils, and the scripts' Args
 RUNS = Path("runs")  # the scripts write runs/{run_name} under the current directory
 LOGS = RUNS / "sweep"  # per-run logs (NAME.log), attempts (NAME.attempts.json), job markers (NAME.job), submitit's
-# the scripts' exit codes (EXIT_DISK_FULL: the sweep exits with it too when a full disk stopped it)
-from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED as EXIT_CTRL_C,  # noqa: E402
-                              EXIT_REQUEUE, EXIT_SIGTERM)
+try:
+    # the scripts' exit codes (EXIT_DISK_FULL: the sweep exits with it too when a full disk stopped it)
+    from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED as EXIT_CTRL_C,  # noqa: E402
+                                  EXIT_REQUEUE, EXIT_SIGTERM)
+    # The Args fields a resumed run may take new values of (total_timesteps only larger): they do not change
+    # what the run learns, so a run whose args.json differs from the plan only in these is no mismatch.
+    # scripts/report.py reads this too: a table cell ignores them (but total_timesteps, another experiment).
+    from aeq_utils.checkpoint import FREE_ON_RESUME  # noqa: E402
+except ModuleNotFoundError as e:
+    sys.exit(f"error: {ROOT} is not a whole checkout of this repository ({e})")
 EXIT_BAD_EXTRA = 2  # an extra flag after -- that a script of the grid does not take
 MAX_FAILURES = 3  # attempts in a row that fail without progress before the sweep leaves a run alone
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
@@ -88,10 +95,6 @@ SLURM_MAX_REQUEUES = 20  # time-limit requeues per run: a 2M-step run may need s
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "CONFIGURING", "COMPLETING",
                      "SUSPENDED", "RESIZING", "SIGNALING", "STAGE_OUT"}
 
-# The Args fields a resumed run may take new values of (total_timesteps only larger): they do not change what
-# the run learns, so a run whose args.json differs from the plan only in these is no mismatch. scripts/report.py
-# reads this too: a table cell ignores them (but total_timesteps, which is a different experiment).
-from aeq_utils.checkpoint import FREE_ON_RESUME  # noqa: E402
 # The fields that never count as a mismatch: seed and run_name are the folder's name, resume is the sweep's.
 FOLDER_FIELDS = ("seed", "run_name", "resume")
 

@@ -424,12 +424,20 @@ def test_bias_cost_benchmark_runs(tmp_path):
     assert (tmp_path / "cost.json").exists()
 
 
-def test_report_plots_the_instruments(instrumented, tmp_path, capsys):
+def test_report_plots_the_instruments(script_name, instrumented, tmp_path, capsys):
     path = Path(__file__).resolve().parent.parent / "scripts" / "report.py"
     spec = importlib.util.spec_from_file_location("report", path)
     report = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(report)
-    report.main([str(instrumented["measured"].parent), "--out", str(tmp_path / "report")])
-    assert (tmp_path / "report" / "bias.png").stat().st_size > 0
-    assert (tmp_path / "report" / "familiarity.png").stat().st_size > 0
+    out = tmp_path / "report"
+    report.main([str(instrumented["measured"].parent), "--out", str(out)])
+    bias_figure = {"aeq_td3": "fig6_bias_td3.png", "aeq_sac": "fig7_bias_sac.png"}[script_name]
+    for name in (bias_figure, "fig4_familiarity.png", "fig4_counts_theory.png"):
+        assert (out / name).stat().st_size > 0, name
     assert "warning" not in capsys.readouterr().err  # every row of bias.csv and familiarity.csv was read
+    # the tracked counts beside theory/'s closed form for this buffer: within 5 sd, and theory's E[c] is right
+    rows = [line.split(" | ") for line in (out / "familiarity_theory.md").read_text().splitlines()[2:]]
+    assert rows
+    for row in rows:
+        measured, theory = float(row[5].split(" ± ")[0]), row[6].rstrip(" |").split(" ± ")
+        assert abs(measured - float(theory[0])) <= 5 * float(theory[1]) + 1, row

@@ -166,9 +166,12 @@ def test_bad_input_is_a_one_line_error(tmp_path, argv, message):
 
 def test_a_missing_script_is_a_one_line_error(tmp_path):
     (tmp_path / "scripts").mkdir()
-    shutil.copy(SWEEP, tmp_path / "scripts" / "sweep.py")  # a checkout without aeq_td3.py beside it
-    proc = subprocess.run([sys.executable, str(tmp_path / "scripts" / "sweep.py"), "--table", "3", "--dry-run"],
-                          cwd=tmp_path, capture_output=True, text=True, env=subprocess_env())
+    shutil.copy(SWEEP, tmp_path / "scripts" / "sweep.py")  # a checkout without aeq_td3.py or aeq_utils/
+    command = [sys.executable, str(tmp_path / "scripts" / "sweep.py"), "--table", "3", "--dry-run"]
+    proc = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=subprocess_env())
+    assert proc.returncode == 1 and "aeq_utils" in proc.stderr and "Traceback" not in proc.stderr
+    shutil.copytree(ROOT / "aeq_utils", tmp_path / "aeq_utils")  # only the script missing
+    proc = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=subprocess_env())
     assert proc.returncode == 1 and "aeq_td3.py" in proc.stderr and "Traceback" not in proc.stderr
 
 
