@@ -7,12 +7,18 @@ instead; SAC's own checks are in tests/test_sac.py.
 """
 import importlib
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+
+# The runs in process too get one intra-op thread, as subprocess_env gives the subprocesses: on 2 shared cores a
+# second thread spin-waits for a busy core, and a tiny run takes 10-30 times as long. It also makes a checkpoint
+# written in a subprocess resume in process with the torch thread count it was made with.
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ["aeq_td3", "aeq_sac"]
@@ -30,6 +36,39 @@ TINY_ARGS = [
     "--batch-size", "32",
     "--num-q", "3",
 ]
+
+
+# What each script adds to TINY_ARGS in the tiny runs: SAC's default 20 critic updates a step would make them 10
+# times slower; 2 updates with the policy every second one still run its whole update loop.
+SCRIPT_TINY_ARGS = {"aeq_sac": ["--utd-ratio", "2", "--policy-frequency", "2"]}
+
+
+def tiny_args_for(name, *extra):
+    """TINY_ARGS with the script's own small settings, then `extra` (a later flag overrides an earlier one)."""
+    return [*TINY_ARGS, *SCRIPT_TINY_ARGS.get(name, []), *map(str, extra)]
+
+
+def main_in_process(algo, argv, cwd, monkeypatch, capsys):
+    """`python <script>.py argv` in cwd, run as algo.main() in this process (a subprocess costs a Python + torch
+    start). Returns a CompletedProcess as the real process would end: sys.exit("message") is exit 1 with the
+    message on stderr, as the interpreter does it; main() returning is exit 0."""
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "argv", [f"{algo.SCRIPT}.py", *map(str, argv)])
+    handler = signal.getsignal(signal.SIGTERM)  # main() installs its own
+    capsys.readouterr()
+    extra_err, code = "", 0
+    try:
+        algo.main()
+    except SystemExit as e:
+        code = e.code
+        if isinstance(code, str):
+            extra_err, code = code + "\n", 1
+        elif code is None:
+            code = 0
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(argv, code, out, err + extra_err)
 
 
 def script_path(name):
@@ -132,3 +171,9 @@ def find_run_dir():
 @pytest.fixture(scope="session")
 def tiny_args():
     return list(TINY_ARGS)
+
+
+@pytest.fixture(scope="session")
+def script_args(script_name):
+    """The tiny run's flags for the script under test (TINY_ARGS with SAC's small UTD)."""
+    return tiny_args_for(script_name)
