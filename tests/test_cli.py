@@ -1,7 +1,9 @@
-"""The command line, end to end, in subprocesses (the script's absolute path, cwd = a temporary directory).
+"""The command line, end to end (cwd = a temporary directory).
 
-Every check runs over each script in SCRIPTS.
-Training runs are few and tiny (TINY_ARGS: 200 Hopper steps) and run in parallel where they are independent.
+Every check runs over each script in SCRIPTS. Real subprocesses (the script's absolute path) where the check needs
+a fresh interpreter or a real process: the runs compared byte for byte, a signal, a video, one bad input each;
+the other bad inputs run main() in process (a subprocess costs a Python + torch start for a check that ends
+before training). Training runs are few and tiny (200 Hopper steps) and run in parallel where they are independent.
 """
 import csv
 import math
@@ -13,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from conftest import main_in_process
 
 AEQ_SCALARS = ["aeq/penalty", "aeq/familiarity", "aeq/max_count", "aeq/uncertainty", "aeq/ensemble_mean_q"]
 
@@ -41,18 +45,28 @@ def assert_clean_failure(proc, needle):
 
 
 def arg_value(args, flag):
-    return int(args[args.index(flag) + 1])
+    """The flag's value as the script reads it: the last one given."""
+    return int(args[len(args) - 1 - args[::-1].index(flag) + 1])
 
 
 # ------------------------------------------------------------------------------- smoke and reproducibility
 
+# 13 evaluations in 200 steps, 7 of them after learning starts at step 100: more than the 10 of the final score
+EVAL_EVERY = 15
+
+
 @pytest.fixture(scope="module")
-def runs(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
+def run_args(script_args):
+    return script_args + ["--eval-frequency", str(EVAL_EVERY)]
+
+
+@pytest.fixture(scope="module")
+def runs(script_name, run_args, run_script, find_run_dir, tmp_path_factory):
     """Three tiny runs in parallel: seed 1 twice (with --save-model) and seed 2."""
     specs = {"a": ["--seed", "1", "--save-model"], "b": ["--seed", "1", "--save-model"], "c": ["--seed", "2"]}
     cwds = {k: tmp_path_factory.mktemp(f"run_{k}") for k in specs}
     with ThreadPoolExecutor(3) as pool:
-        futures = {k: pool.submit(run_script, script_name, tiny_args + extra, cwds[k]) for k, extra in specs.items()}
+        futures = {k: pool.submit(run_script, script_name, run_args + extra, cwds[k]) for k, extra in specs.items()}
         procs = {k: f.result() for k, f in futures.items()}
     for k, proc in procs.items():
         assert proc.returncode == 0, f"run {k} failed:\n{proc.stdout}\n{proc.stderr}"
@@ -60,28 +74,35 @@ def runs(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
     return {k: (procs[k], find_run_dir(cwds[k])) for k in specs}
 
 
-def test_smoke_run_writes_evaluations_csv(runs, tiny_args):
+def test_smoke_run_writes_evaluations_csv(runs, run_args):
     _, run_dir = runs["a"]
     header, rows = read_csv(run_dir / "evaluations.csv")
     assert header[:3] == ["global_step", "return_mean", "return_std"]
-    total, freq = arg_value(tiny_args, "--total-timesteps"), arg_value(tiny_args, "--eval-frequency")
+    total, freq = arg_value(run_args, "--total-timesteps"), arg_value(run_args, "--eval-frequency")
     assert [int(r[0]) for r in rows] == list(range(freq, total + 1, freq))  # one row per evaluation
     for r in rows:
         assert len(r) == len(header)
         assert math.isfinite(float(r[1])) and float(r[2]) >= 0
 
 
-def test_smoke_run_prints_final_score(runs):
+def test_final_score_is_the_mean_of_the_last_10_evaluations(runs):
+    import json
+
     proc, run_dir = runs["a"]
-    _, rows = read_csv(run_dir / "evaluations.csv")
+    returns = [float(r[1]) for r in read_csv(run_dir / "evaluations.csv")[1]]
+    expected = np.mean(returns[-10:])  # the paper's score: the mean of the last 10 evaluations
+    # the run tells the last 10 from the first 10 and from all of them
+    assert len(returns) > 10
+    assert abs(np.mean(returns[:10]) - expected) > 0.01 and abs(np.mean(returns) - expected) > 0.01, returns
+    final = json.loads((run_dir / "final.json").read_text())
+    assert final["final_score"] == pytest.approx(expected, rel=1e-12)
     lines = [line for line in proc.stdout.splitlines() if "final score" in line]
-    assert len(lines) == 1, proc.stdout
-    printed = float(lines[0].rsplit(":", 1)[1])
-    expected = np.mean([float(r[1]) for r in rows][-10:])  # the paper's score: mean of the last 10 evaluations
-    assert printed == pytest.approx(expected, abs=0.006)
+    assert lines == [f"final score (mean of the last 10 evaluations): {expected:.2f}"], proc.stdout
+    [(step, logged)] = scalars(run_dir)["eval/final_score"]
+    assert step == final["global_step"] and logged == pytest.approx(expected, rel=1e-6)
 
 
-def test_smoke_run_logs_aeq_scalars(runs, tiny_args):
+def test_smoke_run_logs_aeq_scalars(runs):
     _, run_dir = runs["a"]
     assert list(run_dir.glob("events.out.tfevents.*"))
     logged = scalars(run_dir)
@@ -98,14 +119,15 @@ def test_smoke_run_logs_aeq_scalars(runs, tiny_args):
     np.testing.assert_allclose([v for _, v in logged["eval/return_mean"]], [float(r[1]) for r in rows], rtol=1e-5)
 
 
-def test_run_folder_records_script_and_args(runs, script_name, tiny_args):
+def test_run_folder_records_script_and_args(runs, script_name, run_args):
     import json
 
     _, run_dir = runs["a"]
     saved = json.loads((run_dir / "args.json").read_text())
     assert saved["script"] == script_name
     assert saved["args"]["seed"] == 1 and saved["args"]["env_id"] == "Hopper-v5"
-    assert saved["args"]["total_timesteps"] == arg_value(tiny_args, "--total-timesteps")
+    assert saved["args"]["total_timesteps"] == arg_value(run_args, "--total-timesteps")
+    assert saved["args"]["eval_frequency"] == EVAL_EVERY
 
 
 # each script's own scalars: SAC's entropy coefficient, its loss and the policy's entropy
@@ -122,10 +144,26 @@ def test_smoke_run_logs_the_scripts_own_scalars(runs, script_name):
         assert all(v > 0 for _, v in logged["losses/alpha"])
 
 
-def test_same_seed_reproduces_and_other_seed_differs(runs):
+def test_same_seed_reproduces_and_other_seed_differs(runs, run_args):
     a, b, c = ((runs[k][1] / "evaluations.csv").read_bytes() for k in "abc")
     assert a == b
-    assert a != c
+    # the evaluations after learning started (step 100) are compared too, not only the untrained policy's
+    learning_starts = arg_value(run_args, "--learning-starts")
+    later = [r for r in read_csv(runs["a"][1] / "evaluations.csv")[1] if int(r[0]) > learning_starts]
+    assert len(later) >= 5
+    later_c = [r for r in read_csv(runs["c"][1] / "evaluations.csv")[1] if int(r[0]) > learning_starts]
+    assert a != c and [r[1] for r in later] != [r[1] for r in later_c]
+    # and so are the weights learned
+    model_a, model_b = (torch.load(next(runs[k][1].glob("*.cleanrl_model")), map_location="cpu", weights_only=True)
+                        for k in "ab")
+    assert model_a.keys() == model_b.keys()
+    for name in model_a.keys() - {"args"}:
+        a_state, b_state = model_a[name], model_b[name]
+        if isinstance(a_state, torch.Tensor):  # SAC's log_alpha
+            a_state, b_state = {"": a_state}, {"": b_state}
+        assert a_state.keys() == b_state.keys()
+        for key in a_state:
+            assert torch.equal(a_state[key], b_state[key]), f"{name}.{key}"
 
 
 def test_saved_model_loads_into_actor_and_critics(runs, algo):
@@ -150,9 +188,9 @@ def test_saved_model_loads_into_actor_and_critics(runs, algo):
     env.close()
 
 
-def test_capture_video_writes_videos(script_name, tiny_args, run_script, find_run_dir, tmp_path):
+def test_capture_video_writes_videos(script_name, script_args, run_script, find_run_dir, tmp_path):
     # MuJoCo renders headless: the script defaults MUJOCO_GL to egl when asked for videos
-    proc = run_script(script_name, tiny_args + ["--capture-video"], tmp_path)
+    proc = run_script(script_name, script_args + ["--capture-video"], tmp_path)
     assert proc.returncode == 0, proc.stderr
     run_name = find_run_dir(tmp_path).name
     assert list((tmp_path / "videos" / run_name).glob("*.mp4")), proc.stderr
@@ -186,42 +224,41 @@ BAD_INPUTS = [
 ]
 
 
-@pytest.fixture(scope="module")
-def bad_runs(script_name, tiny_args, run_script, tmp_path_factory):
-    """All bad-input runs at once, 3 at a time (each is a Python + torch start that fails before training)."""
-    cwds = {name: tmp_path_factory.mktemp(name) for name, _, _ in BAD_INPUTS}
-    with ThreadPoolExecutor(3) as pool:
-        futures = {name: pool.submit(run_script, script_name, tiny_args + extra, cwds[name], 120)
-                   for name, extra, _ in BAD_INPUTS}
-        return {name: (f.result(), cwds[name]) for name, f in futures.items()}
-
-
 @pytest.mark.parametrize("name,extra,flag", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
-def test_bad_input_fails_cleanly_before_training(bad_runs, name, extra, flag):
-    proc, cwd = bad_runs[name]
+def test_bad_input_fails_cleanly_before_training(algo, tiny_args, name, extra, flag, tmp_path, monkeypatch, capsys):
+    proc = main_in_process(algo, tiny_args + extra, tmp_path, monkeypatch, capsys)
     assert_clean_failure(proc, flag)
-    assert not (Path(cwd) / "runs").exists(), "a run directory was created for a run that never started"
+    assert not (tmp_path / "runs").exists(), "a run directory was created for a run that never started"
+
+
+def test_bad_input_in_a_real_process_is_one_line_and_exit_1(script_name, tiny_args, run_script, tmp_path):
+    # what the in-process cases stand for: the interpreter prints sys.exit's message, and nothing else comes out
+    # of a fresh start (no import-time warning on stderr)
+    proc = run_script(script_name, tiny_args + ["--batch-size", "0"], tmp_path, 120)
+    assert_clean_failure(proc, "--batch-size")
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert not (tmp_path / "runs").exists()
 
 
 # ------------------------------------------------------------------------------- divergence and Ctrl-C
 
-def test_diverging_training_stops_cleanly(script_name, tiny_args, run_script, find_run_dir, tmp_path):
+def test_diverging_training_stops_cleanly(algo, script_args, find_run_dir, tmp_path, monkeypatch, capsys):
     # Adam with lr 1e30 moves every weight by ~1e30 on the first update: the next losses overflow to inf/NaN
-    proc = run_script(script_name, tiny_args + ["--learning-rate", "1e30"], tmp_path)
+    proc = main_in_process(algo, script_args + ["--learning-rate", "1e30"], tmp_path, monkeypatch, capsys)
     assert_clean_failure(proc, "diverged")
     assert proc.returncode == 65
     run_dir = find_run_dir(tmp_path)
     header, rows = read_csv(run_dir / "evaluations.csv")
     assert header[:3] == ["global_step", "return_mean", "return_std"]
-    freq = arg_value(tiny_args, "--eval-frequency")
+    freq = arg_value(script_args, "--eval-frequency")
     assert rows, "the evaluation before the divergence was lost"
     assert [int(r[0]) for r in rows] == [freq * (k + 1) for k in range(len(rows))]
     assert all(len(r) == len(header) for r in rows)
     assert math.isfinite(float(rows[0][1]))  # evaluated before learning started
 
 
-def test_ctrl_c_stops_cleanly_and_keeps_logs(script_name, tiny_args, popen_script, find_run_dir, tmp_path):
-    args = list(tiny_args)
+def test_ctrl_c_stops_cleanly_and_keeps_logs(script_name, script_args, popen_script, find_run_dir, tmp_path):
+    args = list(script_args)
     args[args.index("--total-timesteps") + 1] = "100000"
     freq = arg_value(args, "--eval-frequency")
     learning_starts = arg_value(args, "--learning-starts")
