@@ -2,12 +2,17 @@
 
 The contract: on the CPU, a run killed at any point after its first checkpoint and resumed writes an
 evaluations.csv byte-identical to the same run never interrupted, and the same final weights. The runs are
-tiny (TINY_ARGS, 400 Hopper steps, learning from 50, an evaluation every 50, a checkpoint every 100); one of
-them is interrupted three ways in turn (CHAIN) while the others run beside it. Refusals and the pieces
-(EpisodeRecorder, the buffer's state, the atomic write) are checked in process.
+tiny (TINY_ARGS, 400 Hopper steps, learning from 50, an evaluation every 50, a checkpoint every 100). One run goes
+the whole way in one process (the reference); another (the chain) is run to 200 steps, extended to 400 with
+--resume, killed, resumed and stopped by SIGTERM, and resumed to the end; a third gets SIGTERM without checkpoints.
+No check depends on when a signal lands: each asserts what must hold wherever it landed (the exit code by the
+state the run was in, the CSV a prefix of the reference's, the resumed run equal to the reference).
+Refusals, the resume's safeguards and the pieces (EpisodeRecorder, the buffer's state, the atomic write) are
+checked in process.
 """
 import csv
 import json
+import select
 import shutil
 import signal
 import subprocess
@@ -16,11 +21,14 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, subprocess_env
+from aeq_utils.checkpoint import EpisodeRecorder
+from aeq_utils.errors import UsageError
+from conftest import ROOT, SCRIPT_TINY_ARGS, main_in_process, subprocess_env
 
 TOTAL, EVERY = 400, 100
 EXIT_REQUEUE, EXIT_SIGTERM = 75, 143
@@ -71,24 +79,36 @@ def has_checkpoint(run_dir):
     return (Path(run_dir) / "checkpoint.pt").exists()
 
 
+def final(run_dir):
+    path = Path(run_dir) / "final.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def progressed_past_its_checkpoint(run_dir):
+    """A condition, made before the process starts, that holds once that process has written an evaluation past
+    the checkpoint it resumes from (or past step 0): a row of its own, in the evaluations.csv it rewrote when it
+    started (a new file), not a row the previous process left."""
+    path = Path(run_dir) / "evaluations.csv"
+    old_file = path.stat().st_ino if path.exists() else None
+    start = checkpoint(run_dir)["global_step"] if has_checkpoint(run_dir) else 0
+
+    def condition(run_dir):
+        try:
+            rewritten = path.stat().st_ino != old_file
+        except FileNotFoundError:
+            return False
+        rows = csv_steps(run_dir)
+        return rewritten and bool(rows) and rows[-1] > start
+
+    return condition
+
+
 def scalars(run_dir):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
-# SAC's 20 critic updates per step would make these runs 10 times slower; 2 still make several per step
-SCRIPT_ARGS = {"aeq_sac": ["--utd-ratio", "2"]}
-
-# One run interrupted three ways in turn, each time resumed with the same full command plus --resume:
-# (name, when to signal, which signal)
-CHAIN = [
-    ("kill_after_checkpoint", has_checkpoint, signal.SIGKILL),  # as soon as the first checkpoint (100) is in place
-    ("kill_mid", has_row(250), signal.SIGKILL),  # past the checkpoint at 200 (inside an episode), before 300
-    ("term", has_row(350), signal.SIGTERM),  # checkpoints the step it is in, exits 75
-]
 
 
 @pytest.fixture(scope="module")
@@ -98,136 +118,152 @@ def base_args(script_name, tiny_args):
     # the instruments too, measuring at the checkpoint steps: their CSVs and scalars must resume exactly as well
     instruments = ["--bias-eval-frequency", EVERY, "--bias-eval-states", 4, "--track-indices", 0, 7, 300,
                    "--track-frequency", 30]
-    return args + SCRIPT_ARGS.get(script_name, []) + ["--save-model"] + [str(a) for a in instruments]
+    return args + SCRIPT_TINY_ARGS.get(script_name, []) + ["--save-model"] + [str(a) for a in instruments]
 
 
-def run_until(popen_script, script_name, args, cwd, run_dir, condition, sig):
-    """Runs the script, sends `sig` as soon as condition(run_dir) holds; returns the process and what the run
-    folder held when it had stopped."""
+def run_until(popen_script, script_name, args, cwd, run_dir, sig, condition=None, deadline_s=300):
+    """Runs the script and sends `sig` once condition(run_dir) holds (by default: once it has progressed past
+    its checkpoint); returns the process and what the run folder held when it had stopped. The signal may land
+    any time after the condition held, or after the run ended (then it does nothing)."""
+    condition = condition or progressed_past_its_checkpoint(run_dir)
     proc = popen_script(script_name, args, cwd)
-    fired, deadline = False, time.monotonic() + 300
+    fired, deadline = False, time.monotonic() + deadline_s
     try:
-        while not fired and proc.poll() is None and time.monotonic() < deadline:
+        while not fired and proc.poll() is None:
+            assert time.monotonic() < deadline, f"{sig.name} not sent within {deadline_s} s"
             if condition(run_dir):
-                proc.send_signal(sig)
+                proc.send_signal(sig)  # nothing if the process has just ended
                 fired = True
-            time.sleep(0.005)
+            else:
+                time.sleep(0.02)
         out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert fired, f"the run ended before its signal:\n{err}"
     return subprocess.CompletedProcess(args, proc.returncode, out, err), {
-        "rows": csv_steps(run_dir), "csv": (run_dir / "evaluations.csv").read_bytes(),
-        "done": (run_dir / "final.json").exists(),
+        "rows": csv_steps(run_dir), "csv": (run_dir / "evaluations.csv").read_bytes(), "final": final(run_dir),
         "checkpoint": checkpoint(run_dir) if has_checkpoint(run_dir) else None}
+
+
+# The chain after its first 200 steps: each stage resumes with the same full command plus --resume and gets its
+# signal once it has written an evaluation past the checkpoint it resumed from
+CHAIN = [("kill", signal.SIGKILL), ("term", signal.SIGTERM)]
+SHORT = 200  # the chain's first run, then extended to TOTAL
 
 
 @pytest.fixture(scope="module")
 def runs(script_name, base_args, popen_script, run_script, tmp_path_factory):
-    """In parallel: the reference run (never interrupted); the CHAIN run; a run of 200 steps then extended to
-    TOTAL; a run without checkpoints that gets SIGTERM."""
+    """In parallel: the reference run (never interrupted); the chain; a run without checkpoints that gets SIGTERM."""
     cwd = tmp_path_factory.mktemp("ckpt")
-    dirs = {name: cwd / "runs" / name for name in ("reference", "chain", "short", "no_checkpoints")}
+    dirs = {name: cwd / "runs" / name for name in ("reference", "chain", "no_checkpoints")}
     args = {name: with_flags(base_args, ["--run-name", name]) for name in dirs}
-    resume = {name: flags + ["--resume", f"runs/{name}"] for name, flags in args.items()}
+    resume = args["chain"] + ["--resume", "runs/chain"]
 
     def chain():
-        stops = {}
-        for i, (stage, condition, sig) in enumerate(CHAIN):
-            stops[stage] = run_until(popen_script, script_name, resume["chain"] if i else args["chain"], cwd,
-                                     dirs["chain"], condition, sig)
-        return stops, run_script(script_name, resume["chain"], cwd)
+        short = run_script(script_name, with_flag(args["chain"], "--total-timesteps", SHORT), cwd)
+        assert short.returncode == 0, short.stderr
+        short = {"final": final(dirs["chain"]), "checkpoint": checkpoint(dirs["chain"])}
+        stops = {stage: run_until(popen_script, script_name, resume, cwd, dirs["chain"], sig) for stage, sig in CHAIN}
+        return short, stops, run_script(script_name, resume, cwd)
 
-    def short():
-        first = run_script(script_name, with_flag(args["short"], "--total-timesteps", 200), cwd)
-        return first, (dirs["short"] / "final.json").read_text(), run_script(script_name, resume["short"], cwd)
-
-    with ThreadPoolExecutor(4) as pool:
+    with ThreadPoolExecutor(3) as pool:
         reference = pool.submit(run_script, script_name, args["reference"], cwd)
-        chained, extended = pool.submit(chain), pool.submit(short)
+        chained = pool.submit(chain)
         no_checkpoints = pool.submit(run_until, popen_script, script_name,
                                      with_flag(args["no_checkpoints"], "--checkpoint-frequency", 0), cwd,
-                                     dirs["no_checkpoints"], has_row(100), signal.SIGTERM)
-        out = {"reference": reference.result(), "chain": chained.result(), "short": extended.result(),
-               "no_checkpoints": no_checkpoints.result()}
-    finished = [out["reference"], out["chain"][1], out["short"][0], out["short"][2]]
-    for proc in finished:
+                                     dirs["no_checkpoints"], signal.SIGTERM, has_row(100))
+        out = {"reference": reference.result(), "chain": chained.result(), "no_checkpoints": no_checkpoints.result()}
+    for proc in [out["reference"], out["chain"][2]]:
         assert proc.returncode == 0, f"{proc.args}:\n{proc.stdout}\n{proc.stderr}"
         assert "Traceback" not in proc.stderr and "torch threads" not in proc.stderr, proc.stderr
-    return {"dirs": dirs, "stops": out["chain"][0], "short": out["short"], "no_checkpoints": out["no_checkpoints"]}
+    return {"dirs": dirs, "short": out["chain"][0], "stops": out["chain"][1], "no_checkpoints": out["no_checkpoints"]}
 
 
-@pytest.mark.parametrize("name", ["chain", "short"])
-def test_resumed_run_matches_the_uninterrupted_run(runs, script_name, name):
-    ref, run = runs["dirs"]["reference"], runs["dirs"][name]
+def test_resumed_run_matches_the_uninterrupted_run(runs, script_name):
+    ref, run = runs["dirs"]["reference"], runs["dirs"]["chain"]
     assert (run / "evaluations.csv").read_bytes() == (ref / "evaluations.csv").read_bytes()
     model = f"{script_name}.cleanrl_model"
     a, b = (torch.load(d / model, map_location="cpu", weights_only=True) for d in (ref, run))
     assert_equal_tensors({k: v for k, v in a.items() if k != "args"}, {k: v for k, v in b.items() if k != "args"})
-    final_ref, final_run = (json.loads((d / "final.json").read_text()) for d in (ref, run))
+    final_ref, final_run = final(ref), final(run)
     assert final_run["global_step"] == TOTAL and final_run["final_score"] == final_ref["final_score"]
     assert json.loads((run / "args.json").read_text())["args"]["total_timesteps"] == TOTAL
 
 
-@pytest.mark.parametrize("name", ["chain", "short"])
-def test_resumed_instruments_match_the_uninterrupted_run(runs, name):
-    ref, run = runs["dirs"]["reference"], runs["dirs"][name]
+def test_resumed_instruments_match_the_uninterrupted_run(runs):
+    ref, run = runs["dirs"]["reference"], runs["dirs"]["chain"]
     for csv_name in ("bias.csv", "familiarity.csv"):
         assert (run / csv_name).read_bytes() == (ref / csv_name).read_bytes(), csv_name
     with open(ref / "bias.csv", newline="") as f:
         assert [int(r[0]) for r in list(csv.reader(f))[1:]] == list(range(EVERY, TOTAL + 1, EVERY))
 
 
+def test_the_extended_run_resumed_inside_an_episode_from_a_finished_run(runs):
+    # the first 200 steps ended as a finished run; the resume that extended it replayed an episode under way
+    short = runs["short"]
+    assert short["final"]["global_step"] == SHORT and short["checkpoint"]["global_step"] == SHORT
+    assert len(short["checkpoint"]["env"]["actions"]) > 0, "the checkpoint is at an episode boundary"
+
+
 def test_every_interruption_left_a_prefix_of_the_uninterrupted_csv(runs):
     ref = (runs["dirs"]["reference"] / "evaluations.csv").read_bytes()
-    for stage, (_, stop) in runs["stops"].items():
+    for stage, (_, stop) in [*runs["stops"].items(), ("no_checkpoints", runs["no_checkpoints"])]:
         complete = stop["csv"][: stop["csv"].rfind(b"\n") + 1]  # a SIGKILL may cut the last row short
         assert ref.startswith(complete), stage
 
 
-def test_sigkill_right_after_the_first_checkpoint(runs):
-    proc, stop = runs["stops"]["kill_after_checkpoint"]
-    assert proc.returncode == -signal.SIGKILL
-    assert stop["checkpoint"]["global_step"] == EVERY
+def assert_finished(proc, stop):
+    """The signal landed after the run's last step: it ended as an uninterrupted run does."""
+    assert proc.returncode == 0, proc.stderr
+    assert stop["final"]["global_step"] == TOTAL and stop["rows"] == list(range(50, TOTAL + 1, 50))
 
 
-def test_sigkill_inside_an_episode_drops_the_rows_after_the_checkpoint(runs):
-    proc, stop = runs["stops"]["kill_mid"]
-    assert proc.returncode == -signal.SIGKILL
+def test_a_sigkill_anywhere_leaves_the_last_checkpoint_and_no_stale_final_json(runs):
+    proc, stop = runs["stops"]["kill"]
+    if proc.returncode == 0:
+        return assert_finished(proc, stop)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
     step = stop["checkpoint"]["global_step"]
-    assert step == 2 * EVERY and stop["rows"][-1] > step  # rows past the checkpoint were written, then redone
-    assert len(stop["checkpoint"]["env"]["actions"]) > 0, "the checkpoint is at an episode boundary"
+    assert SHORT <= step <= TOTAL and (step % EVERY == 0 or step == TOTAL)  # a SIGKILL writes no checkpoint
+    assert set(range(50, step + 1, 50)) <= set(stop["rows"])  # every evaluation up to the checkpoint is kept
+    # the finished short run's final.json went when the resume started: a killed resume is not a finished run
+    assert stop["final"] is None or stop["final"]["global_step"] == TOTAL
 
 
-def test_sigterm_checkpoints_the_current_step_and_exits_75(runs):
+def test_a_sigterm_anywhere_checkpoints_the_step_it_stopped_at_and_exits_75(runs):
     proc, stop = runs["stops"]["term"]
+    if proc.returncode == 0:
+        return assert_finished(proc, stop)
     assert proc.returncode == EXIT_REQUEUE, proc.stderr
     assert "--resume runs/chain" in proc.stderr and "Traceback" not in proc.stderr
-    step = stop["checkpoint"]["global_step"]
-    assert 350 <= step < TOTAL
+    resumed_from = runs["stops"]["kill"][1]["checkpoint"]["global_step"]
+    step = stop["checkpoint"]["global_step"]  # any step, not only a checkpoint step
+    assert resumed_from < step <= TOTAL
     # the logs were flushed: every evaluation up to the checkpoint is in the CSV, none after it
-    assert stop["rows"] == list(range(50, step + 1, 50)) and not stop["done"]
+    assert stop["rows"] == list(range(50, step + 1, 50)) and stop["final"] is None
+    assert [row[0] for row in stop["checkpoint"]["loop"]["evaluations"]] == stop["rows"]
 
 
 def test_sigterm_without_checkpoints_exits_143_and_keeps_the_logs(runs):
     proc, stop = runs["no_checkpoints"]
+    if proc.returncode == 0:
+        return assert_finished(proc, stop)
     assert proc.returncode == EXIT_SIGTERM, proc.stderr
     assert "no checkpoint" in proc.stderr and "Traceback" not in proc.stderr
-    assert stop["checkpoint"] is None and stop["rows"][:2] == [50, 100]
+    assert stop["checkpoint"] is None and stop["final"] is None
+    assert stop["rows"] == list(range(50, stop["rows"][-1] + 1, 50)) and stop["rows"][-1] >= 100
 
 
 def test_finished_run_keeps_its_checkpoint_and_marks_itself_done(runs):
     run = runs["dirs"]["reference"]
     assert checkpoint(run)["global_step"] == TOTAL  # what lets --resume --total-timesteps LARGER extend it
     assert sorted(p.name for p in run.glob("*.tmp")) == []
-    final = json.loads((run / "final.json").read_text())
-    assert set(final) == {"final_score", "global_step", "wall_time_s"} and final["global_step"] == TOTAL
+    done = final(run)
+    assert set(done) == {"final_score", "global_step", "wall_time_s"} and done["global_step"] == TOTAL
     with open(run / "evaluations.csv", newline="") as f:
         returns = [float(r[1]) for r in list(csv.reader(f))[1:]]
-    assert final["final_score"] == pytest.approx(np.mean(returns[-10:]))
-    assert json.loads(runs["short"][1])["global_step"] == 200  # the short run was done before it was extended
+    assert done["final_score"] == pytest.approx(np.mean(returns[-10:]))
 
 
 def test_tensorboard_continues_without_gaps_or_duplicates(runs):
@@ -260,8 +296,20 @@ def _other_script_args(run_dir):
     (run_dir / "args.json").write_text(json.dumps(saved))
 
 
+def _env_that_does_not_replay(run_dir):
+    # what a resume finds when the env's episode, replayed from its reset, ends elsewhere than it did (an env
+    # whose reset or steps depend on more than its RNG and the actions)
+    ckpt = checkpoint(run_dir)
+    env = ckpt["env"]
+    if env["actions"] is None:  # the checkpoint is between episodes: give it an episode to replay
+        env["actions"] = torch.zeros((2, 3))
+    env["obs"] = torch.full((11,), 7.0, dtype=torch.float64)
+    torch.save(ckpt, run_dir / "checkpoint.pt")
+
+
 # name: (how to change a copy of the finished reference run (None: no copy), extra flags, text in the error)
 REFUSALS = {
+    "env-does-not-replay": (_env_that_does_not_replay, [], "Hopper-v5 did not replay to its saved state"),
     "no-such-folder": (False, [], "no args.json"),
     "no-checkpoint": (lambda d: (d / "checkpoint.pt").unlink(), [], "no checkpoint.pt"),
     "other-script-run": (_other_script_args, [], "aeq_other"),
@@ -309,6 +357,78 @@ def test_bad_checkpoint_flags_fail_before_training(algo, base_args, tmp_path, mo
     assert not (tmp_path / "runs").exists()
 
 
+# ------------------------------------------------------------------------------- the resume's safeguards
+
+def resume_flags(base_args, *extra):
+    return with_flags(base_args, ["--run-name", "reference", *extra]) + ["--resume", "runs/reference"]
+
+
+def test_a_resume_with_another_torch_thread_count_warns(runs, algo, base_args, tmp_path, monkeypatch, capsys):
+    threads = torch.get_num_threads()
+
+    def other_thread_count(run_dir):
+        ckpt = checkpoint(run_dir)
+        assert ckpt["torch_threads"] == threads  # the subprocesses' and this process's (conftest): 1
+        ckpt["torch_threads"] = threads + 2
+        torch.save(ckpt, run_dir / "checkpoint.pt")
+
+    _copy_run(runs, "reference", tmp_path, other_thread_count)
+    proc = main_in_process(algo, resume_flags(base_args), tmp_path, monkeypatch, capsys)  # nothing left to run
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.splitlines() == [f"warning: the run used {threads + 2} torch threads and resumes with "
+                                        f"{threads}: on the CPU it will not match an uninterrupted run"]
+
+
+def test_a_resume_of_a_finished_run_that_crashes_leaves_no_final_json(runs, algo, base_args, tmp_path, monkeypatch,
+                                                                       capsys):
+    # final.json marks a run done (the sweep skips it): the resume removes it when it starts, so a crash after
+    # that cannot leave the extended run looking finished
+    run_dir = _copy_run(runs, "reference", tmp_path)
+    assert final(run_dir)["global_step"] == TOTAL
+
+    def crash(*args):
+        raise RuntimeError("a crash in the extended run")
+
+    monkeypatch.setattr(algo, "evaluate", crash)  # the first evaluation after the resume, at TOTAL + 50
+    with pytest.raises(RuntimeError, match="a crash in the extended run"):
+        main_in_process(algo, resume_flags(base_args, "--total-timesteps", TOTAL + EVERY), tmp_path, monkeypatch,
+                        capsys)
+    assert final(run_dir) is None
+    assert checkpoint(run_dir)["global_step"] == TOTAL and csv_steps(run_dir) == list(range(50, TOTAL + 1, 50))
+
+
+class CountingResets(gym.Env):
+    """An env whose reset depends on how often it was reset, not on its RNG: its episodes do not replay."""
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    resets = 0
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.resets += 1
+        self.x = np.array([self.resets, 0.0])
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.x + [0.0, float(action[0])]
+        return self.x.copy(), 0.0, False, False, {}
+
+
+def test_an_episode_that_does_not_replay_to_its_saved_state_is_refused():
+    env = EpisodeRecorder(CountingResets())
+    env.reset(seed=1)
+    env.reset(seed=1)  # the second episode starts at [2, 0]; a fresh env's replay of it starts at [1, 0]
+    env.step(np.array([0.5], dtype=np.float32))
+    state = env.state_dict()
+    with pytest.raises(UsageError, match="did not replay to its saved state"):
+        EpisodeRecorder(CountingResets()).load_state_dict(state)
+    # the check is no false alarm: an env that did replay loads
+    again = EpisodeRecorder(CountingResets())
+    again.reset(seed=0)
+    again.load_state_dict(state)
+    np.testing.assert_array_equal(again.step(np.array([0.0], dtype=np.float32))[0], [2.0, 0.5])
+
+
 # ------------------------------------------------------------------------------- the pieces, in process
 
 CHILD = """
@@ -329,6 +449,8 @@ def test_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(tmp_pat
     child = subprocess.Popen([sys.executable, "-c", CHILD.format(root=str(ROOT)), str(path)],
                              env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        ready, _, _ = select.select([child.stdout], [], [], 120)  # a deadline on the wait
+        assert ready, "the child did not start its second checkpoint within 120 s"
         assert child.stdout.readline().strip() == "writing", child.stderr.read()
         child.kill()
         child.communicate(timeout=30)
