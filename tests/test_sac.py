@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import aeq_sac
-from conftest import capture_step_grads, perturb, random_batch
+from conftest import capture_step_grads, main_in_process, perturb, random_batch
 
 OBS_DIM, ACT_DIM, N = 5, 2, 4
 LOW, HIGH = np.array([-2.0, 0.0], dtype=np.float32), np.array([2.0, 1.0], dtype=np.float32)
@@ -258,8 +258,10 @@ SAC_BAD_INPUTS = [
 
 
 @pytest.mark.parametrize("name,extra,flag", SAC_BAD_INPUTS, ids=[b[0] for b in SAC_BAD_INPUTS])
-def test_sac_bad_input_fails_cleanly_before_training(tmp_path, run_script, tiny_args, name, extra, flag):
-    proc = run_script("aeq_sac", tiny_args + extra, tmp_path, 120)
-    out = proc.stdout + proc.stderr
-    assert proc.returncode != 0 and flag in proc.stderr and "Traceback" not in out, out
+def test_sac_bad_input_fails_cleanly_before_training(tmp_path, monkeypatch, capsys, tiny_args, name, extra, flag):
+    # in process, as a real process would end (tests/test_cli.py runs one bad input in a real one)
+    proc = main_in_process(aeq_sac, tiny_args + extra, tmp_path, monkeypatch, capsys)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and flag in lines[0], proc.stderr
     assert not (Path(tmp_path) / "runs").exists()
