@@ -367,11 +367,16 @@ INSTRUMENTS = ["--bias-eval-frequency", "100", "--bias-eval-states", "16", "--tr
                "--track-frequency", "50"]
 
 
+# learning from step 50, so the bias measured at step 100 is of trained critics; an evaluation every 25 steps, so
+# four evaluations come after it
+LEARNING_STARTS, EVAL_EVERY = 50, 25
+
+
 @pytest.fixture(scope="module")
-def instrumented(script_name, tiny_args, run_script, find_run_dir, tmp_path_factory):
+def instrumented(script_name, script_args, run_script, find_run_dir, tmp_path_factory):
     """The tiny run with and without every instrument, in parallel."""
     cwds = {k: tmp_path_factory.mktemp(k) for k in ("plain", "measured")}
-    base = tiny_args + (["--utd-ratio", "2"] if script_name == "aeq_sac" else [])  # SAC's 20 updates a step are slow
+    base = script_args + ["--learning-starts", str(LEARNING_STARTS), "--eval-frequency", str(EVAL_EVERY)]
     with ThreadPoolExecutor(2) as pool:
         futures = {k: pool.submit(run_script, script_name, base + (INSTRUMENTS if k == "measured" else []), cwds[k])
                    for k in cwds}
@@ -384,6 +389,11 @@ def instrumented(script_name, tiny_args, run_script, find_run_dir, tmp_path_fact
 def test_instruments_do_not_change_the_run(instrumented):
     plain = (instrumented["plain"] / "evaluations.csv").read_text()
     assert plain == (instrumented["measured"] / "evaluations.csv").read_text()
+    # several evaluations after learning started and after a bias measurement (step 100) and tracked counts
+    _, rows = read_csv(instrumented["measured"] / "evaluations.csv")
+    assert [int(r[0]) for r in rows if int(r[0]) > 100] == [125, 150, 175, 200]
+    _, measured = read_csv(instrumented["measured"] / "bias.csv")
+    assert int(measured[0][0]) == 100 > LEARNING_STARTS
     assert not (instrumented["plain"] / "bias.csv").exists()
     assert not (instrumented["plain"] / "familiarity.csv").exists()
 
