@@ -126,18 +126,21 @@ def test_uniformly_random_actions_before_learning_starts_and_none_after(trace):
 
 
 def test_actions_after_learning_starts_are_the_actors_plus_exploration_noise(trace):
-    # one N(0, 1) draw per step from learning on, scaled by --exploration-noise and the action scale (1 on
-    # Hopper), added to the actor's action and clipped to the box
-    draws = trace["draws"]
-    assert [step for step, _ in draws] == list(range(STARTS, TOTAL))
     steps = trace["steps"][STARTS:]
     actor_actions = np.array([s["actor_action"] for s in steps])
     actions = np.array([s["action"] for s in steps])
+    assert (actions >= -1).all() and (actions <= 1).all()  # clipped to Hopper's box
+    # away from the box's bounds the clip never cuts: there the action minus the actor's is the noise itself,
+    # N(0, (exploration_noise * action_scale)^2) with action_scale 1 on Hopper
+    free = np.abs(actor_actions) < 1 - 3 * NOISE
+    noise = (actions - actor_actions)[free]
+    assert noise.size >= 80 and (noise != 0).all(), "an action after --learning-starts has no noise"
+    assert abs(noise.mean()) < 4 * NOISE / np.sqrt(noise.size) and 0.75 * NOISE < noise.std() < 1.25 * NOISE
+    # exactly: one N(0, 1) draw per step from learning on, scaled, added to the actor's action and clipped
+    draws = trace["draws"]
+    assert [step for step, _ in draws] == list(range(STARTS, TOTAL))
     z = np.array([draw.numpy() for _, draw in draws])
     np.testing.assert_allclose(actions, np.clip(actor_actions + NOISE * z, -1, 1), rtol=0, atol=1e-6)
-    inside = np.abs(actions) < 1  # where the clip left the noise whole
-    assert inside.mean() > 0.75
-    assert (actions[inside] != actor_actions[inside]).all(), "an action after --learning-starts has no noise"
 
 
 def test_critics_every_step_actor_and_targets_every_policy_frequency_steps(trace):
