@@ -16,6 +16,7 @@ import torch
 import aeq_td3 as td3
 
 SEED, TOTAL, STARTS, POLICY_FREQUENCY, NOISE, EVAL_EVERY = 4, 160, 100, 3, 0.2, 40
+LEARNING_RATE = 3e-5  # the actor stays away from the bounds, where the clip would cut the noise
 
 
 def fingerprint(module):
@@ -27,7 +28,7 @@ def fingerprint(module):
 @pytest.fixture(scope="module")
 def trace(tmp_path_factory):
     t = {"envs": [], "agents": [], "steps": [], "samples": [], "calls": [], "evaluations": [], "resets": [],
-         "draws": []}
+         "draws": [], "evaluating": False}
 
     def step_count():
         return len(t["steps"])  # training steps taken so far: the global step of the one under way
@@ -45,7 +46,7 @@ def trace(tmp_path_factory):
             return obs, info
 
         def traced_step(action):
-            if index == 0:  # the training env: what the agent acted on, its nets as they were when it acted
+            if index == 0 and not t["evaluating"]:  # a training step: what the agent acted on, its nets then
                 agent = t["agents"][0]
                 obs = torch.as_tensor(last_obs["obs"], dtype=torch.float32)[None]
                 with torch.no_grad():
@@ -91,7 +92,11 @@ def trace(tmp_path_factory):
 
     def traced_evaluate(actor, env, episodes, device):
         t["evaluations"].append({"step": step_count(), "actor": actor, "env": env})
-        return evaluate(actor, env, episodes, device)
+        t["evaluating"] = True
+        try:
+            return evaluate(actor, env, episodes, device)
+        finally:
+            t["evaluating"] = False
 
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path_factory.mktemp("td3_schedule"))
@@ -103,7 +108,7 @@ def trace(tmp_path_factory):
             mp.setattr(td3.AEQTD3, name, counting(name, getattr(td3.AEQTD3, name)))
         args = td3.Args(env_id="Hopper-v5", seed=SEED, total_timesteps=TOTAL, learning_starts=STARTS,
                         policy_frequency=POLICY_FREQUENCY, exploration_noise=NOISE, eval_frequency=EVAL_EVERY,
-                        eval_episodes=1, buffer_size=1000, batch_size=32, num_q=3)
+                        eval_episodes=1, buffer_size=1000, batch_size=32, num_q=3, learning_rate=LEARNING_RATE)
         td3.check_args(args)
         td3.train(args)
     assert len(t["steps"]) == TOTAL and len(t["agents"]) == 1
