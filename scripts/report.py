@@ -392,6 +392,7 @@ def results_table(groups):
             "paper_table": ref[0] if ref else None, "paper_steps": ref[1] if ref else None,
             "paper_mean": ref[2] if ref else None, "paper_std": ref[3] if ref else None,
             "runs": [{"folder": str(r.folder), "seed": r.seed, "score": r.score, "last_step": r.last_step,
+                      "last_return": float(r.returns[-1]),
                       "total_timesteps": r.total_timesteps, "finished": r.finished, "counted": r in counted}
                      for r in runs],
         })
