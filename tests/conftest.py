@@ -90,9 +90,16 @@ def _run_script(name, args, cwd, timeout=180):
                           env=subprocess_env(), capture_output=True, text=True, timeout=timeout)
 
 
+def with_default_sigint():
+    """For Popen's preexec_fn: Ctrl-C as in a terminal. A shell's background job (CI started with `&`) ignores
+    SIGINT, the child would inherit that, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _popen_script(name, args, cwd):
     return subprocess.Popen([sys.executable, str(script_path(name)), *map(str, args)], cwd=cwd,
-                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=with_default_sigint)
 
 
 def _find_run_dir(cwd):

@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import pytest
 
 from scripts import sweep
-from tests.conftest import ROOT, TINY_ARGS, subprocess_env
+from tests.conftest import ROOT, TINY_ARGS, subprocess_env, with_default_sigint
 
 SWEEP = ROOT / "scripts" / "sweep.py"
 # the sweep's tiny runs: TD3 (2 critics) on Hopper-v5 with TINY_ARGS' sizes, a checkpoint every 100 steps
@@ -618,7 +618,8 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     runs = tmp_path / "runs"
     # its own process group, as a terminal's foreground job: Ctrl-C sends SIGINT to every process in it
     proc = subprocess.Popen([sys.executable, str(SWEEP), *args], cwd=tmp_path, env=subprocess_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=with_default_sigint)
     wait_until(lambda: (runs / "Hopper-v5__TD3__1" / "checkpoint.pt").exists(), "first checkpoint (step 100)",
                proc=proc)
     os.killpg(proc.pid, signal.SIGINT)
