@@ -1,6 +1,6 @@
 """Learning checks (slow): AEQ-TD3, TD3, AEQ-SAC and SAC get close to solving small tasks within a fixed budget.
 
-Run with `python -m pytest -m slow`; the budgets and the scores measured with them are in the README.
+Run with `python -m pytest -m slow`; the budgets and the scores measured with them are in docs/testing.md.
 """
 import pytest
 
