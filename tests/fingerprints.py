@@ -1,8 +1,8 @@
 """Same-seed fingerprints: the sha256 of evaluations.csv, bias.csv and familiarity.csv of short real runs.
 
 A refactor that claims "no result changed" is checked against fingerprints recorded from the code before it
-(tests/fingerprints.json, one set per CPU capability and torch version: float results differ between AVX-512 and
-AVX2 kernels). Each case is a short Hopper run of one script and one --q-target, instruments on or off; the
+(tests/fingerprints.json, one set per CPU capability, torch version and MuJoCo version: float results differ
+between AVX-512 and AVX2 kernels, and MuJoCo 4.1.0 moved Hopper's physics in the last bits). Each case is a short Hopper run of one script and one --q-target, instruments on or off; the
 "resumed" cases stop at half the budget with a checkpoint and continue with --resume to the full budget, and
 must match the uninterrupted run.
 
@@ -20,6 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import mujoco
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,7 +48,7 @@ def cases():
 
 
 def machine_key():
-    return f"{torch.backends.cpu.get_cpu_capability()}/torch {torch.__version__}"
+    return f"{torch.backends.cpu.get_cpu_capability()}/torch {torch.__version__}/mujoco {mujoco.__version__}"
 
 
 def _main(module, argv):
