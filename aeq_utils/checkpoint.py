@@ -27,6 +27,7 @@ CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.js
 # the flags a resumed run may change, since they do not change what it learns (--total-timesteps only grows)
 FREE_ON_RESUME = ("total_timesteps", "checkpoint_frequency", "save_model", "track", "wandb_project_name",
                   "wandb_entity")
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)  # the errnos of a full disk or quota
 
 
 class Sigterm:
@@ -106,7 +107,7 @@ def write_atomically(path, write, size=0):
             os.remove(tmp)
         free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
         # torch.save reports a full disk as a RuntimeError ("unexpected pos"), not as ENOSPC
-        if (isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)) or free < size:
+        if (isinstance(e, OSError) and e.errno in NO_SPACE) or free < size:
             raise DiskFull(path, size, free) from None
         raise
     os.replace(tmp, path)

@@ -1,7 +1,6 @@
 """The command line: flags in (tyro, with its errors in one line), the shared flag checks, a resumed run's flags,
 and main()'s exit codes out (aeq_utils.errors lists them)."""
 import contextlib
-import errno
 import io
 import json
 import math
@@ -14,13 +13,12 @@ from dataclasses import fields, replace
 import gymnasium as gym
 import tyro
 
-from aeq_utils.checkpoint import FREE_ON_RESUME, Sigterm
+from aeq_utils.checkpoint import FREE_ON_RESUME, NO_SPACE, Sigterm
 from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED, DiskFull, Preempted,
                               TrainingDiverged, UsageError)
 from aeq_utils.sim_state import has_sim_state
 
 MAX_SEED = 2**32 - 1 - 100
-NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 def parse_flags(args_class, argv=None, default=None):
@@ -28,7 +26,9 @@ def parse_flags(args_class, argv=None, default=None):
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
-            return tyro.cli(args_class, args=argv, default=default)
+            parsed = tyro.cli(args_class, args=argv, default=default)
+        sys.stderr.write(captured.getvalue())  # a warning tyro printed on a good parse still reaches the user
+        return parsed
     except SystemExit as e:
         if not e.code:  # --help
             raise
