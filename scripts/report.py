@@ -119,6 +119,13 @@ class Run:
     returns: np.ndarray  # the return_mean of each evaluation
     finished: bool
     optional: dict = field(default_factory=dict)  # "bias", "familiarity": {column: array}; "scalars": {tag: (x, y)}
+    versions: list | None = None  # args.json's "versions": the libraries and commit it ran under, per resume
+
+    @property
+    def libraries(self):
+        """The numeric libraries' versions the run used (several where a resume changed them); () unrecorded."""
+        return tuple(sorted({", ".join(f"{k} {v}" for k, v in sorted(entry.items())
+                                       if k not in ("from_step", "commit")) for entry in self.versions or []}))
 
     @property
     def score(self):
@@ -193,13 +200,13 @@ def read_scalars(folder, tags):
 
 
 def read_args(folder):
-    """(script, args dict) from args.json, or None with a warning."""
+    """(script, args dict, versions) from args.json, or None with a warning."""
     try:
         data = json.loads((folder / "args.json").read_text())
         args = data["args"]
         for key in ("env_id", "exp_name", "seed"):
             args[key]
-        return data.get("script"), args
+        return data.get("script"), args, data.get("versions")
     except (OSError, ValueError, KeyError, TypeError) as e:
         warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}): skipped")
         return None
@@ -247,7 +254,7 @@ def load_runs(runs_dir, optional=False):
         read = read_args(folder)
         if read is None:
             continue
-        script, args = read
+        script, args, versions = read
         if not (folder / "evaluations.csv").exists():
             warn(f"{folder}: no evaluations.csv: skipped")
             continue
@@ -260,7 +267,8 @@ def load_runs(runs_dir, optional=False):
         config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION}
         config["script"] = script
         run = Run(folder, script, str(args["env_id"]), str(args["exp_name"]), args.get("seed"), total, config,
-                  evaluations["global_step"], evaluations["return_mean"], is_finished(folder, total))
+                  evaluations["global_step"], evaluations["return_mean"], is_finished(folder, total),
+                  versions=versions)
         if optional:
             for name, columns in (("bias", BIAS_COLUMNS), ("familiarity", FAMILIARITY_COLUMNS)):
                 if (folder / f"{name}.csv").exists():
@@ -320,6 +328,11 @@ def group_runs(runs, include_unfinished=False):
                 warn(f"{r.folder}: unfinished (last evaluation at step {r.last_step} of {r.total_timesteps}): "
                      + ("counted (--include-unfinished)" if include_unfinished
                         else "left out (--include-unfinished counts it)"))
+        # pooled, as the seeds of one configuration; said, since a same-seed rerun needs each run's own versions
+        libraries = sorted({lib for r in g.counted for lib in r.libraries})
+        if len(libraries) > 1:
+            warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
+                 f"({' | '.join(libraries)}); args.json's \"versions\" says which run used which")
     return sorted(out, key=lambda g: (g.env_id, g.exp_name, g.label))
 
 
@@ -393,7 +406,8 @@ def results_table(groups):
             "paper_mean": ref[2] if ref else None, "paper_std": ref[3] if ref else None,
             "runs": [{"folder": str(r.folder), "seed": r.seed, "score": r.score, "last_step": r.last_step,
                       "last_return": float(r.returns[-1]),
-                      "total_timesteps": r.total_timesteps, "finished": r.finished, "counted": r in counted}
+                      "total_timesteps": r.total_timesteps, "finished": r.finished, "counted": r in counted,
+                      "versions": r.versions}
                      for r in runs],
         })
     return cells

@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -377,6 +378,34 @@ def test_a_resume_with_another_torch_thread_count_warns(runs, algo, base_args, t
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.splitlines() == [f"warning: the run used {threads + 2} torch threads and resumes with "
                                         f"{threads}: on the CPU it will not match an uninterrupted run"]
+
+
+def test_a_resume_under_other_library_versions_warns_and_records_them(runs, algo, base_args, tmp_path,
+                                                                       monkeypatch, capsys):
+    # args.json's "versions" is what a same-seed rerun needs; a resume under others is not the run it continues
+    def made_under_mujoco_3(run_dir):
+        saved = json.loads((run_dir / "args.json").read_text())
+        assert [entry["from_step"] for entry in saved["versions"]] == [0]
+        saved["versions"][0]["mujoco"] = "3.0.0"
+        (run_dir / "args.json").write_text(json.dumps(saved))
+
+    run_dir = _copy_run(runs, "reference", tmp_path, made_under_mujoco_3)
+    now = json.loads((run_dir / "args.json").read_text())["versions"][0]
+    proc = main_in_process(algo, resume_flags(base_args), tmp_path, monkeypatch, capsys)  # nothing left to run
+    assert proc.returncode == 0, proc.stderr
+    assert [line for line in proc.stderr.splitlines() if "versions" in line] == [
+        f"warning: resumed at step {TOTAL} under other versions (mujoco 3.0.0 -> {mujoco.__version__}): the steps "
+        "from here on are not the ones the run would have taken"]
+    versions = json.loads((run_dir / "args.json").read_text())["versions"]
+    assert versions == [{**now, "mujoco": "3.0.0"}, {**now, "from_step": TOTAL, "mujoco": mujoco.__version__}]
+
+
+def test_a_resume_under_the_same_versions_keeps_one_record(runs, algo, base_args, tmp_path, monkeypatch, capsys):
+    run_dir = _copy_run(runs, "reference", tmp_path)
+    before = json.loads((run_dir / "args.json").read_text())["versions"]
+    proc = main_in_process(algo, resume_flags(base_args), tmp_path, monkeypatch, capsys)
+    assert proc.returncode == 0 and "versions" not in proc.stderr, proc.stderr
+    assert json.loads((run_dir / "args.json").read_text())["versions"] == before
 
 
 def test_a_resume_of_a_finished_run_that_crashes_leaves_no_final_json(runs, algo, base_args, tmp_path, monkeypatch,

@@ -8,11 +8,14 @@ before training). Training runs are few and tiny (200 Hopper steps) and run in p
 import csv
 import math
 import signal
+import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -129,6 +132,16 @@ def test_run_folder_records_script_and_args(runs, script_name, run_args):
     assert saved["args"]["seed"] == 1 and saved["args"]["env_id"] == "Hopper-v5"
     assert saved["args"]["total_timesteps"] == arg_value(run_args, "--total-timesteps")
     assert saved["args"]["eval_frequency"] == EVAL_EVERY
+    # what a same-seed rerun needs: the numeric libraries' versions and this checkout's commit
+    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=Path(__file__).parent,
+                            capture_output=True, text=True)
+    [versions] = saved["versions"]
+    assert versions["from_step"] == 0
+    assert {k: versions[k] for k in ("torch", "gymnasium", "mujoco", "numpy")} == {
+        "torch": torch.__version__, "gymnasium": gym.__version__, "mujoco": mujoco.__version__,
+        "numpy": np.__version__}
+    if commit.returncode == 0:
+        assert versions["commit"].removesuffix("-dirty") == commit.stdout.strip()
 
 
 # each script's own scalars: SAC's entropy coefficient, its loss and the policy's entropy

@@ -277,6 +277,37 @@ def test_csv_and_json_hold_the_tables_numbers(tmp_path, capsys):
     assert (cell["budget"], cell["at_budget"], cell["left_out"], cell["label"]) == (60000, 5, 0, "TD3")
 
 
+def with_versions(folder, *entries):
+    saved = json.loads((folder / "args.json").read_text())
+    saved["versions"] = [{"from_step": step, "torch": "2.13.0+cpu", "gymnasium": "1.4.0", "mujoco": mujoco,
+                          "numpy": "2.4.6", "commit": commit} for step, mujoco, commit in entries]
+    (folder / "args.json").write_text(json.dumps(saved))
+
+
+def test_a_cell_of_runs_under_other_library_versions_is_pooled_and_said(tmp_path, capsys):
+    # one configuration, so one cell; the warning and report.json tell which run a same-seed rerun needs what for
+    runs = tmp_path / "runs"
+    with_versions(write_run(runs, "Hopper-v5__TD3__1", [1.0] * 3, env_id="Hopper-v5", exp_name="TD3", seed=1),
+                  (0, "4.0.1", "aaa"))
+    with_versions(write_run(runs, "Hopper-v5__TD3__2", [2.0] * 3, env_id="Hopper-v5", exp_name="TD3", seed=2),
+                  (0, "4.0.1", "bbb"), (10000, "4.1.0", "bbb"))
+    out = run_report(capsys, runs, "--json", tmp_path / "r.json")
+    [line] = [line for line in out.err.splitlines() if "versions" in line]
+    assert line.startswith("warning: Hopper-v5 TD3: its runs were made under different library versions")
+    assert "mujoco 4.0.1" in line and "mujoco 4.1.0" in line
+    [cell] = json.loads((tmp_path / "r.json").read_text())["cells"]
+    assert cell["seeds"] == 2
+    assert [[v["mujoco"] for v in r["versions"]] for r in cell["runs"]] == [["4.0.1"], ["4.0.1", "4.1.0"]]
+
+
+def test_runs_under_one_set_of_library_versions_but_other_commits_raise_no_warning(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    for seed, commit in ((1, "aaa"), (2, "bbb")):
+        with_versions(write_run(runs, f"Hopper-v5__TD3__{seed}", [1.0] * 3, env_id="Hopper-v5", exp_name="TD3",
+                                seed=seed), (0, "4.1.0", commit))
+    assert "versions" not in run_report(capsys, runs).err
+
+
 @pytest.mark.parametrize("total, table", [(300_000, "Table 2, 300000: 3220.0 ± 566.0"),
                                           (2_000_000, "Table 1, 2000000: 4563.8 ± 294.3")])
 def test_sac_is_matched_to_the_table_with_the_closest_step_count(tmp_path, capsys, total, table):
