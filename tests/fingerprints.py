@@ -2,9 +2,9 @@
 
 A refactor that claims "no result changed" is checked against fingerprints recorded from the code before it
 (tests/fingerprints.json, one set per CPU capability, torch version and MuJoCo version: float results differ
-between AVX-512 and AVX2 kernels, and MuJoCo 4.1.0 moved Hopper's physics in the last bits). Each case is a short Hopper run of one script and one --q-target, instruments on or off; the
-"resumed" cases stop at half the budget with a checkpoint and continue with --resume to the full budget, and
-must match the uninterrupted run.
+between AVX-512 and AVX2 kernels, and MuJoCo 4.1.0 moved Hopper's physics in the last bits). Each case is a
+short Hopper run of one script and one --q-target, instruments on or off; the "resumed" cases stop at half the
+budget with a checkpoint and continue with --resume to the full budget, and must match the uninterrupted run.
 
     python tests/fingerprints.py --record      # write this machine's fingerprints from the code as it is
     python tests/fingerprints.py               # compare with them (tests/test_fingerprints.py does this)

@@ -15,10 +15,6 @@ RESULTS = ROOT / "results"
 SMALL_FILES = {"args.json", "evaluations.csv", "bias.csv", "familiarity.csv", "final.json"}
 
 
-def run_folders():
-    return sorted(p for p in (RESULTS / "runs").iterdir() if p.is_dir())
-
-
 def test_every_run_the_report_counts_is_committed_with_only_its_small_files():
     committed = subprocess.run(["git", "ls-files", "results/runs"], cwd=ROOT, capture_output=True, text=True)
     if committed.returncode != 0:
@@ -56,7 +52,7 @@ def test_the_readme_shows_the_reports_tables():
 def test_the_runs_of_a_row_finished_their_budget_and_differ_only_in_their_seed():
     """One configuration per row: the runs of a row differ in their seed only."""
     rows = {}
-    for folder in run_folders():
+    for folder in sorted(p for p in (RESULTS / "runs").iterdir() if p.is_dir()):
         args = json.loads((folder / "args.json").read_text())["args"]
         assert json.loads((folder / "final.json").read_text())["global_step"] == args["total_timesteps"], folder.name
         key = (args["env_id"], args["exp_name"])
