@@ -3,6 +3,7 @@ planning and following of one call, and its exit code."""
 import signal
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field, fields
 from typing import Literal
 
@@ -77,20 +78,22 @@ class Progress:
 
     def __init__(self, total, status_every=0.0):
         self.bar = tqdm(total=total, unit="run", disable=not sys.stdout.isatty(), dynamic_ncols=True)
-        self.results = {}  # name: (how it started, status, details)
+        self.results = {}  # name: (how it started, done / stopped / failed / diverged / disk full, details)
         self.status_every, self.last_status = status_every, time.time()
 
     def finished(self, name, how, status, details):
         if how != State.RERUN:  # how the last attempt started: a requeued run resumed
             how = {"resume": State.RESUME, "extend": State.EXTEND}.get(details.get("state"), how)
+        if status == "failed" and details.get("kind") in ("diverged", "disk full"):
+            status = details["kind"]
         self.results[name] = (how, status, details)
-        said, log = ledger.describe(details) if status == "failed" else "", LOGS / f"{name}.log"
+        said, log = ledger.describe(details) if status not in ("done", "stopped") else "", LOGS / f"{name}.log"
         self.bar.write(
             f"done     {name}  final score {details['final_score']:.1f}  wall {details['wall_time_s']:.0f} s"
             + {State.RESUME: "  (resumed)", State.EXTEND: "  (extended)", State.RERUN: "  (rerun)"}.get(how, "")
             if status == "done" else f"stopped  {name}  (rerun the sweep to resume it)" if status == "stopped" else
             f"diverged {name}  {said}: later sweeps leave it alone (--rerun-failed)  (log: {log})"
-            if details.get("kind") == "diverged" else f"failed   {name}  {said}  (log: {log})")
+            if status == "diverged" else f"failed   {name}  {said}  (log: {log})")
         self.bar.update(1)
 
     def status(self, names, force=False):
@@ -102,21 +105,20 @@ class Progress:
 
 
 def follow(running, progress, locks, until_one=False):
-    """Reports the finished ones of running = {name: (plan, submitit job, RunJob)}, until none is left (or, with
-    until_one, after one round); returns the failures' details."""
-    failures = []
+    """Reports the finished ones of running = {name: (plan, submitit job, RunJob)} until none is left (or, with
+    until_one, after one round); returns the names reported."""
+    reported = []
     while running:
         for name in [n for n, (_, job, _) in running.items() if job.done()]:
             plan, job, run_job = running.pop(name)
-            status, details = jobs.outcome(job, run_job)
             locks.release([name])
-            progress.finished(name, plan.state, status, details)
-            failures += [details] * (status == "failed")
+            progress.finished(name, plan.state, *jobs.outcome(job, run_job))
+            reported.append(name)
         progress.status(list(running))
         if until_one:
-            return failures
+            break
         time.sleep(0.5)
-    return failures
+    return reported
 
 
 def execute_local(o, todo, extra, progress, locks):
@@ -124,26 +126,24 @@ def execute_local(o, todo, extra, progress, locks):
     executor, env = jobs.make_executor(o), jobs.job_env(o)
     pending, running, disk_full = list(todo), {}, None
     try:
-        while pending or running:
+        while pending and disk_full is None or running:
             while pending and len(running) < o.jobs and disk_full is None:
                 plan = pending.pop(0)
                 run_job = jobs.make_job(plan, o.checkpoint_frequency, extra, env)
                 # the job's processes ignore Ctrl-C (they inherit SIG_IGN): the sweep stops them, with a checkpoint
                 previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
                 try:
-                    submitted = executor.submit(run_job)
+                    running[plan.run.name] = (plan, executor.submit(run_job), run_job)
                 finally:
                     signal.signal(signal.SIGINT, previous)
-                live.write_marker(plan.run.name, "local", submitted.job_id)
-                running[plan.run.name] = (plan, submitted, run_job)
-            full = [d for d in follow(running, progress, locks, until_one=True) if d.get("kind") == "disk full"]
-            if full and disk_full is None:
-                disk_full = full[0].get("message") or "no space left on device"
-                if pending:
-                    progress.bar.write(f"disk full ({disk_full}): not starting the {len(pending)} remaining runs; "
-                                       "free some space and rerun this command")
-            if disk_full is not None and not running:
-                break
+                live.write_marker(plan.run.name, "local", running[plan.run.name][1].job_id)
+            for name in follow(running, progress, locks, until_one=True):
+                _, status, details = progress.results[name]
+                if status == "disk full" and disk_full is None:
+                    disk_full = details.get("message") or "no space left on device"
+                    if pending:
+                        progress.bar.write(f"disk full ({disk_full}): not starting the {len(pending)} remaining "
+                                           "runs; free some space and rerun this command")
             time.sleep(0.5)
     except KeyboardInterrupt:
         progress.bar.write(f"interrupted: stopping {len(running)} running runs with a checkpoint "
@@ -155,16 +155,16 @@ def execute_local(o, todo, extra, progress, locks):
 
 def execute_slurm(o, todo, extra, progress, locks):
     """Submits todo as one job array and follows it; returns (the names still queued or running, None)."""
-    executor, env = jobs.make_executor(o), jobs.job_env(o)
-    run_jobs = [jobs.make_job(plan, o.checkpoint_frequency, extra, env) for plan in todo]
-    with executor.batch():  # one job array
+    executor, env, running = jobs.make_executor(o), jobs.job_env(o), {}
+    with executor.batch():  # one job array; the job ids exist once the batch is submitted
+        run_jobs = [jobs.make_job(plan, o.checkpoint_frequency, extra, env) for plan in todo]
         submitted = [executor.submit(rj) for rj in run_jobs]
-    for plan, job in zip(todo, submitted):
+    for plan, job, run_job in zip(todo, submitted, run_jobs):
         live.write_marker(plan.run.name, "slurm", job.job_id)
+        running[plan.run.name] = (plan, job, run_job)
     array = submitted[0].job_id.split("_")[0]
     progress.bar.write(f"submitted Slurm job array {array} ({len(submitted)} runs); submitit's files in "
                        f"{LOGS / 'submitit'}")
-    running = {p.run.name: (p, job, rj) for p, job, rj in zip(todo, submitted, run_jobs)}
     try:
         if not o.no_wait:
             follow(running, progress, locks)
@@ -177,10 +177,6 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def counts(plans):
-    return ", ".join(f"{sum(p.state is s for p in plans)} {s.value}" for s in State)
-
-
 def prepare(argv, locks):
     """(the options, the flags after --, each run's Plan, the paper's rows not run); UsageError on bad input."""
     k = argv.index("--") if "--" in argv else len(argv)
@@ -190,7 +186,7 @@ def prepare(argv, locks):
     planned = planned_args(runs, o.checkpoint_frequency, extra, {flag(f.name) for f in fields(Sweep)})
     names = [r.name for r in runs]
     running = live.live_jobs(names, locks.take(names, o.dry_run))
-    return o, extra, [plan_run(r, planned[r.name], running.get(r.name), r.command(o.checkpoint_frequency, extra),
+    return o, extra, [plan_run(r, planned[r.name], r.command(o.checkpoint_frequency, extra), running.get(r.name),
                                o.rerun_mismatched, o.rerun_failed, o.dry_run) for r in runs], not_run
 
 
@@ -211,14 +207,14 @@ def main(argv=None):
 def run_plans(o, plans, not_run, extra, locks):
     if not_run:
         print(f"# not run: {not_run}")
-    todo = [p for p in plans if p.state in TO_RUN]
+    todo, states = [p for p in plans if p.state in TO_RUN], Counter(p.state for p in plans)
     locks.release([p.run.name for p in plans if p not in todo])
     if o.dry_run:
         for p in plans:
             print(f"# {p.state}: {p.run.name}" + (f": {p.note}" if p.note else ""))
             if p in todo:
                 print(jobs.display(p.command))
-        print(f"# {len(plans)} runs: {counts(plans)}"
+        print(f"# {len(plans)} runs: " + ", ".join(f"{states[s]} {s.value}" for s in State)
               + (f" (a Slurm array of {len(todo)})" if o.executor == "slurm" and todo else ""))
         return
     for p in plans:
@@ -240,40 +236,32 @@ def run_plans(o, plans, not_run, extra, locks):
     finally:
         progress.bar.close()
         signal.signal(signal.SIGTERM, previous)
-    results = progress.results
-    summarize(plans, results, outstanding, disk_full, o.executor)
-    if any(status == "failed" and d.get("kind") != "disk full" for _, status, d in results.values()):
+    ended = Counter(status for _, status, _ in progress.results.values())
+    summarize(len(plans), states, progress.results, ended, outstanding, o.executor == "slurm")
+    if disk_full is not None:
+        print(f"disk full: {disk_full}; free some space and rerun the same command")
+    elif outstanding or ended["stopped"]:
+        print("rerun the same command to resume the stopped runs, start the others, or follow those on Slurm")
+    if ended["failed"] or ended["diverged"]:
         sys.exit(1)
     if disk_full is not None:
         sys.exit(EXIT_DISK_FULL)
-    if outstanding or any(status == "stopped" for _, status, _ in results.values()):
+    if outstanding or ended["stopped"]:
         sys.exit(EXIT_REQUEUE)
 
 
-def summarize(plans, results, outstanding, disk_full, executor):
+def summarize(total, states, results, ended, outstanding, slurm):
     """One line that counts every run by its state, then the end of each failed run's log."""
-    def named(status, kinds=None):
-        return [n for n, (_, s, d) in results.items() if s == status and (kinds is None or d.get("kind") in kinds)]
-    done, how = named("done"), {n: h for n, (h, s, _) in results.items() if s == "done"}
-    full, diverged = named("failed", ("disk full",)), named("failed", ("diverged",))
-    failed = [n for n in named("failed") if n not in full + diverged]
-    left = {s: sum(p.state is s for p in plans) for s in State}
-    slurm = executor == "slurm"  # outstanding: still on Slurm, or (local) not started
-    waiting = (f"{len(named('stopped')) + len(outstanding) * (not slurm)} stopped or not started"
+    how = Counter(h for h, status, _ in results.values() if status == "done")
+    waiting = (f"{ended['stopped'] + len(outstanding) * (not slurm)} stopped or not started"  # local: not started
                + f", {len(outstanding)} still on Slurm" * slurm)
-    print(f"sweep: {len(plans)} runs: {len(done)} done now ({sum(h is State.EXTEND for h in how.values())} extended, "
-          f"{sum(h is State.RESUME for h in how.values())} resumed, {sum(h is State.RERUN for h in how.values())} "
-          f"rerun), {left[State.DONE]} already done, {len(failed)} failed, {len(diverged)} diverged, {len(full)} out "
-          f"of disk space, {waiting}; left alone: {left[State.MISMATCHED]} "
-          f"mismatched, {left[State.DIVERGED]} diverged before, {left[State.FAILED]} {State.FAILED.value}, "
-          f"{left[State.RUNNING]} running elsewhere")
-    for name in failed + diverged + full:
-        kind = results[name][2].get("kind")
-        print(f"{kind if kind in ('diverged', 'disk full') else 'failed'}: {name} "
-              f"({ledger.describe(results[name][2])}), the end of {LOGS / (name + '.log')}:")
-        for line in live.log_tail(LOGS / f"{name}.log"):
-            print(f"    {line}")
-    if disk_full is not None:
-        print(f"disk full: {disk_full}; free some space and rerun the same command")
-    elif outstanding or named("stopped"):
-        print("rerun the same command to resume the stopped runs, start the others, or follow those on Slurm")
+    print(f"sweep: {total} runs: {ended['done']} done now ({how[State.EXTEND]} extended, {how[State.RESUME]} resumed, "
+          f"{how[State.RERUN]} rerun), {states[State.DONE]} already done, {ended['failed']} failed, "
+          f"{ended['diverged']} diverged, {ended['disk full']} out of disk space, {waiting}; left alone: "
+          f"{states[State.MISMATCHED]} mismatched, {states[State.DIVERGED]} diverged before, {states[State.FAILED]} "
+          f"{State.FAILED.value}, {states[State.RUNNING]} running elsewhere")
+    for name, (_, status, details) in results.items():
+        if status not in ("done", "stopped"):
+            print(f"{status}: {name} ({ledger.describe(details)}), the end of {LOGS / (name + '.log')}:")
+            for line in live.log_tail(LOGS / f"{name}.log"):
+                print(f"    {line}")

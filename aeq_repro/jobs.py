@@ -16,33 +16,26 @@ from aeq_repro import ledger
 from aeq_repro.grid import ROOT
 from aeq_repro.ledger import LOGS, RUNS
 from aeq_repro.live import HEARTBEAT_S, last_line, sweep_file
-from aeq_repro.plan import TO_RUN, State, aside, checkpoint_step, decide, read_final, resume_command
+from aeq_repro.plan import TO_RUN, State, aside, checkpoint_step, plan_run, read_final
 from aeq_utils.errors import UsageError
 
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
 
 
-HOW = {State.EXTEND: "extend", State.RESUME: "resume", State.RERUN: "rerun", State.NEW: "fresh"}
-
-
 class RunJob(submitit.helpers.Checkpointable):
-    """Runs one script command in `cwd`, its output appended to `log`. The folder's state is decided when the job
-    starts (decide(), as the planner does), so a job that Slurm requeues resumes from the last checkpoint."""
+    """Runs a script command in `cwd`, its output appended to `log`. The run's state is planned again when the job
+    starts (plan_run(), as the sweep's planner does), so a job that Slurm requeues resumes from the last
+    checkpoint."""
 
-    def __init__(self, name, command, cwd, log, env, planned, move_aside=None, job=None):
-        self.name, self.command, self.cwd, self.log, self.env = name, list(command), str(cwd), str(log), dict(env)
+    def __init__(self, run, command, cwd, log, env, planned, move_aside=None, job=None):
+        self.run, self.command, self.cwd, self.log, self.env = run, list(command), str(cwd), str(log), dict(env)
         self.planned, self.move_aside = planned, move_aside  # move_aside: on the first start only
         self.job = job or uuid.uuid4().hex[:12]  # the attempt record's name for this job, requeued or not
         self._proc = None
 
-    def child_env(self):
-        env = dict(os.environ)
-        for key, value in self.env.items():  # None unsets (the local executor hides the GPUs otherwise)
-            if value is None:
-                env.pop(key, None)
-            else:
-                env[key] = value
-        return {**env, "PYTHONUNBUFFERED": "1"}
+    @property
+    def name(self):
+        return self.run.name
 
     def start_over(self):
         """--rerun-mismatched / --rerun-failed, on the job's first start: the folder aside, the record reset."""
@@ -57,20 +50,18 @@ class RunJob(submitit.helpers.Checkpointable):
         os.chdir(self.cwd)
         run_dir = RUNS / self.name
         self.start_over()
-        decision = decide(run_dir, self.planned)
-        if decision.state is State.DONE:
+        plan = plan_run(self.run, self.planned, self.command)
+        if plan.state is State.DONE:
             return {"status": "done", "state": "done", **read_final(run_dir)}
-        if decision.state not in TO_RUN:
-            raise RuntimeError(f"{self.name}: {decision.state}: {decision.note}")
-        if decision.state is State.RERUN:
+        if plan.state not in TO_RUN:
+            raise RuntimeError(f"{self.name}: {plan.state}: {plan.note}")
+        if plan.state is State.RERUN:
             os.rename(run_dir, aside(run_dir))  # keep what the failed attempt wrote
-        how, command = HOW[decision.state], self.command
-        if decision.resume:
-            command = resume_command(command, self.planned.total_timesteps, run_dir)
+        how = str(plan.state) if plan.state is not State.NEW else "fresh"
         if sweep_file(self.name, "stop").exists():  # the sweep was stopped before this job started its script
             return {"status": "stopped", "state": how}
         attempt = ledger.begin(self.name, how, checkpoint_step(run_dir), self.job)
-        rc, message, stopped = self.run_script(command, how)
+        rc, message, stopped = self.run_script(plan.command, how)
         kind = ledger.classify(rc, message, (run_dir / "final.json").exists())
         if stopped and kind in ("killed", "terminated"):  # stopped before the script could write a checkpoint
             kind = "interrupted"
@@ -81,7 +72,7 @@ class RunJob(submitit.helpers.Checkpointable):
             if os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
                 time.sleep(STOP_TIMEOUT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
             return {"status": "stopped", "state": how}
-        raise RuntimeError(f"{self.name}: {Path(command[1]).name} {kind}, exit {rc}: {message} (log: {self.log})")
+        raise RuntimeError(f"{self.name}: {Path(plan.command[1]).name} {kind}, exit {rc}: {message} (log: {self.log})")
 
     def run_script(self, command, how):
         """(exit code, the last line of its output, whether the sweep asked it to stop)."""
@@ -94,8 +85,9 @@ class RunJob(submitit.helpers.Checkpointable):
             start = log.tell()
             # the script ignores submitit's signal (its default action would kill it without a checkpoint):
             # checkpoint() below stops it with SIGTERM instead
-            self._proc = subprocess.Popen(command, cwd=self.cwd, env=self.child_env(), stdout=log,
-                                          stderr=subprocess.STDOUT,
+            # a None in self.env unsets the variable (the local executor hides the GPUs otherwise)
+            env = {k: v for k, v in {**os.environ, **self.env, "PYTHONUNBUFFERED": "1"}.items() if v is not None}
+            self._proc = subprocess.Popen(command, cwd=self.cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
                                           preexec_fn=lambda: signal.signal(usr_sig, signal.SIG_IGN))
             pid_file.write_text(str(self._proc.pid))  # the local sweep stops a run through this on Ctrl-C
             stopped, beat = False, 0.0
@@ -137,7 +129,7 @@ class RunJob(submitit.helpers.Checkpointable):
         for attempt in (a for a, e in open_.items() if e.get("job") == self.job):
             ledger.end(self.name, attempt, "stopped", proc.returncode, checkpoint_step(RUNS / self.name),
                        "requeued by submitit")
-        return submitit.helpers.DelayedSubmission(RunJob(self.name, self.command, self.cwd, self.log, self.env,
+        return submitit.helpers.DelayedSubmission(RunJob(self.run, self.command, self.cwd, self.log, self.env,
                                                          self.planned, None, self.job))
 
     def __getstate__(self):
@@ -171,7 +163,7 @@ def stop_local(names):
 
 def make_job(plan, checkpoint_frequency, extra, env):
     sweep_file(plan.run.name, "stop").unlink(missing_ok=True)  # a stop asked of an earlier sweep's job
-    return RunJob(plan.run.name, plan.run.command(checkpoint_frequency, extra), Path.cwd(),
+    return RunJob(plan.run, plan.run.command(checkpoint_frequency, extra), Path.cwd(),
                   sweep_file(plan.run.name, "log"), env, plan.planned, plan.move_aside)
 
 

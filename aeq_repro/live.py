@@ -1,9 +1,9 @@
 """What runs where: the per-run lock a sweep holds from planning a run until it has run (so that two sweeps never
 start one run), the markers and heartbeats of the jobs of earlier sweeps, sacct, and the runs' [status] lines."""
+import contextlib
 import fcntl
 import json
 import os
-import re
 import socket
 import subprocess
 import time
@@ -44,14 +44,12 @@ class Locks:
             f = open(path, "a")
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                self.held[name] = f
             except BlockingIOError:
                 f.close()
                 elsewhere.add(name)
-                continue
-            if dry_run:
-                f.close()
-            else:
-                self.held[name] = f
+        if dry_run:
+            self.release()
         return elsewhere
 
     def release(self, names=None):
@@ -71,34 +69,30 @@ def live_jobs(names, locked_elsewhere=()):
     live = {n: "planned or run by another sweep (it holds runs/sweep/NAME.lock)" for n in locked_elsewhere}
     markers = {}
     for name in set(names) - set(live):
-        try:
+        with contextlib.suppress(FileNotFoundError, ValueError):
             markers[name] = json.loads(sweep_file(name, "job").read_text())
-        except (FileNotFoundError, ValueError):
-            pass
-    host, now = socket.gethostname(), None
+    slurm = {m["job_id"] for m in markers.values() if m["executor"] == "slurm"}
+    states = slurm_states(sorted(slurm)) if slurm else {}
     for name, m in markers.items():
-        if m["executor"] != "local":
-            continue
-        if m["host"] == host:
+        if m["executor"] == "slurm":
+            if states.get(m["job_id"], "").split(" ")[0] in LIVE_SLURM_STATES:
+                live[name] = f"{states[m['job_id']].lower()} on Slurm (job {m['job_id']})"
+        elif m["host"] == socket.gethostname():
             if submitit_alive(int(m["job_id"])):
                 live[name] = f"in another sweep on this machine (pid {m['job_id']})"
-            continue
-        if now is None:  # the filesystem's clock, the one that stamped the heartbeat
-            (LOGS / ".now").touch()
-            now = (LOGS / ".now").stat().st_mtime
-        try:
-            age = now - sweep_file(name, "alive").stat().st_mtime
-        except FileNotFoundError:
-            continue
-        if age < STALE_S:
+        elif (age := heartbeat_age(name)) is not None and age < STALE_S:
             live[name] = f"in a sweep on {m['host']} (pid {m['job_id']}, its heartbeat {age:.0f} s ago)"
-    slurm = {n: m["job_id"] for n, m in markers.items() if m["executor"] == "slurm"}
-    if slurm:
-        states = slurm_states(sorted(set(slurm.values())))
-        for name, job_id in slurm.items():
-            if states.get(job_id, "").split(" ")[0] in LIVE_SLURM_STATES:
-                live[name] = f"{states[job_id].lower()} on Slurm (job {job_id})"
     return {n: f"{d}: {run_status(n) or 'no [status] line in its log yet'}" for n, d in live.items()}
+
+
+def heartbeat_age(name):
+    """Seconds since the job's last heartbeat by the filesystem's clock, the one that stamped it; None without."""
+    try:
+        beat = sweep_file(name, "alive").stat().st_mtime
+    except FileNotFoundError:
+        return None
+    (LOGS / ".now").touch()
+    return (LOGS / ".now").stat().st_mtime - beat
 
 
 def submitit_alive(pid):
@@ -149,25 +143,20 @@ def log_tail(path, lines=15):
         return ["(no log)"]
 
 
-STATUS_LINE = re.compile(r"\[status\] step (\d+)/(\d+) \((\d+)%\)\s+(\S+) steps/s\s+ETA (\S+)\s+last eval (.*?)\s*$")
-
-
 def run_status(name, now=None):
-    """The last `[status] step k/n (p%) ... ETA ...` line the script wrote to runs/sweep/NAME.log, as
-    "step k/n (p%), ETA h:mm:ss, last eval ..." (with the line's age when it is over a minute), or None."""
+    """The last `[status] step k/n (p%)  ... steps/s  ETA ...  last eval ...` line the script wrote to
+    runs/sweep/NAME.log, its fields joined by commas (with the line's age when it is over a minute), or None."""
     path = sweep_file(name, "log")
     try:
         with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            f.seek(max(0, f.tell() - 65536))
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))  # the end only: a log may be large
             tail = f.read().decode(errors="replace")
         age = (now or time.time()) - path.stat().st_mtime
     except OSError:
         return None
-    found = [m for m in map(STATUS_LINE.search, tail.splitlines()) if m]
+    found = [line.split("[status] ", 1)[1].strip() for line in tail.splitlines() if "[status] " in line]
     if not found:
         return None
-    step, total, percent, speed, eta, last_eval = found[-1].groups()
-    text = f"step {step}/{total} ({percent}%), {speed} steps/s, ETA {eta}, last eval {last_eval}"
     minutes = int(age // 60)
-    return text + (f" ({minutes} min ago)" if minutes < 120 else f" ({minutes // 60} h ago)") * (age >= 60)
+    ago = (f" ({minutes} min ago)" if minutes < 120 else f" ({minutes // 60} h ago)") if age >= 60 else ""
+    return ", ".join(found[-1].split("  ")) + ago

@@ -26,18 +26,17 @@ MAX_SEED = 2**32 - 1 - 100
 
 
 def parse_flags(args_class, argv=None, default=None):
-    """tyro.cli(args_class); a flag it cannot parse exits 2 with tyro's message as one line, not a box."""
+    """tyro.cli(args_class); a flag it cannot parse raises UsageError (exit 2) with tyro's message as one line."""
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
             parsed = tyro.cli(args_class, args=argv, default=default)
-        sys.stderr.write(captured.getvalue())  # a warning tyro printed on a good parse still reaches the user
-        return parsed
     except SystemExit as e:
         if not e.code:  # --help
             raise
-        print(f"error: {tyro_message(captured.getvalue())}", file=sys.stderr)
-        sys.exit(e.code)
+        raise UsageError(tyro_message(captured.getvalue()), e.code) from None
+    sys.stderr.write(captured.getvalue())  # a warning tyro printed on a good parse still reaches the user
+    return parsed
 
 
 def tyro_message(text):
@@ -186,7 +185,8 @@ def exit_codes():
         with mujoco_warnings_held():
             yield
     except UsageError as e:
-        sys.exit(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
     except TrainingDiverged as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(EXIT_DIVERGED)
