@@ -99,26 +99,24 @@ def expand(table=None, fig=None, script=None, env_ids=None, variants=None, seeds
     if (table is not None) + (fig is not None) + (script is not None) != 1:
         raise UsageError("give exactly one of --table, --fig or --script")
     if script is not None:
-        script = Path(script).name
-        known = {v.script for v in VARIANTS.values()}
+        script, known = Path(script).name, {v.script for v in VARIANTS.values()}
         if script not in known:
             raise UsageError(f"--script {script}: the sweep knows {', '.join(sorted(known))}")
         if not variants or not env_ids:
             raise UsageError("--script needs --variants and --env-ids")
+        other = [v for v in variants if v in VARIANTS and VARIANTS[v].script != script]
+        if other:
+            raise UsageError(f"--variants {other[0]} is a variant of {VARIANTS[other[0]].script}, not of {script}")
         grid = Grid(tuple(env_ids), tuple(variants))
-        for v in grid.variants:
-            if v in VARIANTS and VARIANTS[v].script != script:
-                raise UsageError(f"--variants {v} is a variant of {VARIANTS[v].script}, not of {script}")
     else:
         key = f"table {table}" if table is not None else f"fig {fig}"
         if key not in GRIDS:
             raise UsageError(f"--{key}: the paper's grids here are --table 1, 2, 3 and --fig 8")
-        grid = GRIDS[key]
-        if variants:
-            outside = [v for v in variants if v not in grid.variants]
-            if outside:
-                raise UsageError(f"--variants {' '.join(outside)}: not a row of {key} ({', '.join(grid.variants)})")
-        grid = Grid(tuple(env_ids or grid.env_ids), tuple(variants or grid.variants), grid.not_run)
+        paper = GRIDS[key]
+        outside = [v for v in variants or () if v not in paper.variants]
+        if outside:
+            raise UsageError(f"--variants {' '.join(outside)}: not a row of {key} ({', '.join(paper.variants)})")
+        grid = Grid(tuple(env_ids or paper.env_ids), tuple(variants or paper.variants), paper.not_run)
     unknown = [v for v in grid.variants if v not in VARIANTS]
     if unknown:
         raise UsageError(f"unknown variant {unknown[0]} (known: {', '.join(VARIANTS)})")

@@ -77,7 +77,7 @@ class RunJob(submitit.helpers.Checkpointable):
     def run_script(self, command, how):
         """(exit code, the last line of its output, whether the sweep asked it to stop)."""
         usr_sig = getattr(signal, "SIG" + JobEnvironment.USR_SIG)  # submitit's timeout and preemption signal
-        pid_file, stop_file, alive = (sweep_file(self.name, s) for s in ("pid", "stop", "alive"))
+        stop_file, alive = sweep_file(self.name, "stop"), sweep_file(self.name, "alive")
         with open(self.log, "a") as log:
             log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {how}, "
                       f"OMP_NUM_THREADS={self.env.get('OMP_NUM_THREADS')}: {shlex.join(command)}\n")
@@ -89,12 +89,11 @@ class RunJob(submitit.helpers.Checkpointable):
             env = {k: v for k, v in {**os.environ, **self.env, "PYTHONUNBUFFERED": "1"}.items() if v is not None}
             self._proc = subprocess.Popen(command, cwd=self.cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
                                           preexec_fn=lambda: signal.signal(usr_sig, signal.SIG_IGN))
-            pid_file.write_text(str(self._proc.pid))  # the local sweep stops a run through this on Ctrl-C
             stopped, beat = False, 0.0
             try:
                 # poll rather than wait(): submitit's signal handler (checkpoint) must be able to reap the child
                 while (rc := self._proc.poll()) is None:
-                    if not stopped and stop_file.exists():  # asked before the pid file was there to read
+                    if not stopped and stop_file.exists():  # the local sweep's Ctrl-C (stop_local)
                         stopped = True
                         self._proc.send_signal(signal.SIGTERM)
                     if time.monotonic() - beat >= HEARTBEAT_S:
@@ -103,7 +102,6 @@ class RunJob(submitit.helpers.Checkpointable):
                     time.sleep(0.5)
                 stopped = stopped or stop_file.exists()
             finally:
-                pid_file.unlink(missing_ok=True)
                 alive.unlink(missing_ok=True)
             log.write(f"=== exit {rc}\n")
         with open(self.log, errors="replace") as f:
@@ -153,12 +151,9 @@ def outcome(job, run_job):
 
 
 def stop_local(names):
+    """Asks each run's job to stop its script (SIGTERM: a checkpoint, then exit 75), or not to start it."""
     for name in names:
-        sweep_file(name, "stop").touch()  # first: a job that writes its pid file after this reads it
-        try:
-            os.kill(int(sweep_file(name, "pid").read_text()), signal.SIGTERM)  # a checkpoint, then exit 75
-        except (FileNotFoundError, ValueError, ProcessLookupError):
-            pass  # not started yet (the job reads the stop file), or already finished
+        sweep_file(name, "stop").touch()
 
 
 def make_job(plan, checkpoint_frequency, extra, env):
@@ -198,12 +193,11 @@ def make_executor(options):
         executor = submitit.AutoExecutor(folder=folder, cluster="slurm", slurm_max_num_timeout=s.max_num_timeout)
     except RuntimeError as e:  # no srun on PATH
         raise UsageError(f"--executor slurm: {e}") from None
-    params = dict(name="aeq-sweep", timeout_min=s.timeout_min, cpus_per_task=s.cpus_per_task, tasks_per_node=1,
-                  slurm_signal_delay_s=s.signal_delay_s, slurm_additional_parameters={"requeue": True},
-                  slurm_setup=[f"export PYTHONPATH={shlex.quote(str(ROOT))}${{PYTHONPATH:+:$PYTHONPATH}}"])
-    for key, value in (("slurm_partition", s.partition), ("gpus_per_node", s.gpus_per_node),
-                       ("slurm_array_parallelism", s.array_parallelism)):
-        if value:
-            params[key] = value
-    executor.update_parameters(**params)
+    optional = {"slurm_partition": s.partition, "gpus_per_node": s.gpus_per_node,
+                "slurm_array_parallelism": s.array_parallelism}
+    executor.update_parameters(
+        name="aeq-sweep", timeout_min=s.timeout_min, cpus_per_task=s.cpus_per_task, tasks_per_node=1,
+        slurm_signal_delay_s=s.signal_delay_s, slurm_additional_parameters={"requeue": True},
+        slurm_setup=[f"export PYTHONPATH={shlex.quote(str(ROOT))}${{PYTHONPATH:+:$PYTHONPATH}}"],
+        **{key: value for key, value in optional.items() if value})
     return executor

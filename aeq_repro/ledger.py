@@ -119,6 +119,4 @@ def describe(entry):
     if kind == "diverged":
         found = DIVERGED_LINE.search(message)
         return f"diverged at step {found[1]}" if found else "diverged"
-    if kind == "killed":
-        return message
-    return f"{kind} (exit {entry.get('exit')}): {message}" if message else f"{kind} (exit {entry.get('exit')})"
+    return message if kind == "killed" else f"{kind} (exit {entry.get('exit')})" + f": {message}" * bool(message)

@@ -21,8 +21,8 @@ LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_
 
 
 def sweep_file(name, suffix):
-    """runs/sweep/NAME.pid (the script's pid), .stop (the sweep asks the job to stop), .alive (its heartbeat),
-    .job (the executor and job id), .lock, .log."""
+    """runs/sweep/NAME.stop (the sweep asks the job to stop), .alive (its heartbeat), .job (the executor and job
+    id), .lock, .log."""
     return LOGS / f"{name}.{suffix}"
 
 
