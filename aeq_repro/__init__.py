@@ -2,7 +2,7 @@
 
 - grid: the paper's rows (script, flags, colour, paper row) and grids; a grid's runs (no torch)
 - ledger: each run's attempts (appended, never rewritten), what an exit means, the failure streak
-- plan: a run's planned Args (the script's own tyro Args and check_args) and decide(): its folder's state
+- plan: a run's planned Args (the script's own tyro Args and check_args) and plan_run(): its state
 - live: the per-run lock, which runs earlier sweeps still run (pid, heartbeat, sacct), the [status] lines
 - jobs: the job that runs a script (submitit), the executors
 - cli: the sweep's command line and one call of it
