@@ -88,8 +88,7 @@ class ConstantReward:
         return np.array([self.t], dtype=np.float64), 2.0, self.t >= self.length, False, {}
 
 
-def test_mc_return_matches_hand_computation_and_batches_the_policy(td3):
-    algo = td3
+def test_mc_return_matches_hand_computation_and_batches_the_policy():
     gamma, horizon = 0.9, 6
     lengths = [1, 3, 6, 10]  # the last runs into the horizon
     sims = [ConstantReward(n) for n in lengths]

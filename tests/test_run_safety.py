@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -176,7 +175,7 @@ def test_a_checkpoint_on_a_full_disk_is_one_line_leaves_no_temporary_file_and_re
     code = main_in_process(td3, args, disk, monkeypatch)
     assert code == errors.EXIT_DISK_FULL == 74
     err = one_error_line(capsys)
-    assert f"no space left on the disk of runs/r/checkpoint.pt" in err and "MB free, it needs about" in err
+    assert "no space left on the disk of runs/r/checkpoint.pt" in err and "MB free, it needs about" in err
     run_dir = disk / "runs" / "r"
     assert not (run_dir / "checkpoint.pt.tmp").exists()
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"] == 100  # the previous one

@@ -10,7 +10,6 @@ from theory.bias import (
     TARGETS,
     aeq_bias_curve,
     c4,
-    eq13_zero_bias_familiarity,
     expected_max_std_normal,
     update_bias,
     zero_bias_familiarity,
