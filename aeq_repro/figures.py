@@ -175,7 +175,7 @@ def short(script):
 def by_script(groups):
     scripts = defaultdict(list)
     for g in groups:
-        scripts[g.script].append(g)
+        scripts[g.config["script"]].append(g)
     return sorted(scripts.items(), key=lambda kv: str(kv[0]))
 
 

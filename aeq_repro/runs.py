@@ -6,6 +6,7 @@ import re
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +16,8 @@ from aeq_utils.run_flags import FREE_ON_RESUME
 
 LAST_EVALUATIONS = 10  # the paper's score: the average of a run's last 10 evaluations
 EVALUATION_COLUMNS = ["global_step", "return_mean"]
-BIAS_COLUMNS = ["global_step", "bias_mean", "normalized_bias_mean"]
-FAMILIARITY_COLUMNS = ["global_step", "index", "transition", "count", "familiarity"]
+OPTIONAL_CSVS = {"bias": ["global_step", "bias_mean", "normalized_bias_mean"],
+                 "familiarity": ["global_step", "index", "transition", "count", "familiarity"]}
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
 MOVED_ASIDE = re.compile(r"\.(failed|mismatched)-\d+$")  # scripts/sweep.py's folders of earlier attempts
 # the Args fields a cell does not compare (every other field is the configuration): the folder's, and the
@@ -31,7 +32,6 @@ def warn(message):
 @dataclass
 class Run:
     folder: Path
-    script: str | None
     env_id: str
     exp_name: str
     seed: int | None
@@ -63,12 +63,19 @@ class Group:
     """The runs of one configuration: one row of the table."""
     env_id: str
     exp_name: str
-    script: str | None
-    config: dict
+    config: dict  # its runs' configuration
     runs: list  # every run of the configuration, by seed
     label: str = ""  # the row's name: exp_name, and the flags where it differs from the row's other configurations
     differs: dict = field(default_factory=dict)  # those flags
     counted: list = field(default_factory=list)  # the runs in the numbers (finished ones, unless --include-unfinished)
+
+
+def numbers(fields, at):
+    """The floats at positions `at` of a CSV row, or None when one is no number."""
+    try:
+        return [float(fields[i]) for i in at]
+    except ValueError:
+        return None
 
 
 def read_csv(path, columns):
@@ -78,28 +85,22 @@ def read_csv(path, columns):
     with a warning naming the file."""
     try:
         with open(path, newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, [])
-            missing = [c for c in columns if c not in header]
-            if missing:
-                warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
-                return None
-            at = [header.index(c) for c in columns]
-            rows, dropped = [], 0
-            for row in reader:
-                try:
-                    if len(row) != len(header):
-                        raise ValueError
-                    rows.append([float(row[i]) for i in at])
-                except ValueError:
-                    dropped += 1
+            header, *lines = list(csv.reader(f)) or [[]]
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         warn(f"{path}: unreadable ({e})")
         return None
-    if dropped:
+    missing = [c for c in columns if c not in header]
+    if missing:
+        warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
+        return None
+    at = [header.index(c) for c in columns]
+    rows = [numbers(line, at) if len(line) == len(header) else None for line in lines]
+    kept = [row for row in rows if row is not None]
+    if len(kept) < len(rows):
+        dropped = len(rows) - len(kept)
         warn(f"{path}: dropped {dropped} truncated or malformed row{'s' if dropped > 1 else ''}")
-    table = np.array(rows, dtype=float).reshape(len(rows), len(columns))
-    return {c: table[:, k] for k, c in enumerate(columns)}
+    table = np.array(kept, dtype=float).reshape(-1, len(columns))
+    return dict(zip(columns, table.T))
 
 
 def read_scalars(folder, tags):
@@ -186,19 +187,16 @@ def load_runs(runs_dir, optional=False):
                                   "no evaluations yet: skipped"))
             continue
         total = args.get("total_timesteps")
-        config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION}
-        config["script"] = script
-        run = Run(folder, script, str(args["env_id"]), str(args["exp_name"]), args.get("seed"), total, config,
+        config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": script}
+        run = Run(folder, str(args["env_id"]), str(args["exp_name"]), args.get("seed"), total, config,
                   evaluations["global_step"], evaluations["return_mean"], is_finished(folder, total),
                   versions=versions)
         if optional:
-            for name, columns in (("bias", BIAS_COLUMNS), ("familiarity", FAMILIARITY_COLUMNS)):
-                if (folder / f"{name}.csv").exists():
-                    table = read_csv(folder / f"{name}.csv", columns)
-                    if table is not None and len(table["global_step"]):
-                        run.optional[name] = table
-            scalars = read_scalars(folder, FIG5_TAGS)
-            if scalars:
+            tables = {name: read_csv(folder / f"{name}.csv", columns) for name, columns in OPTIONAL_CSVS.items()
+                      if (folder / f"{name}.csv").exists()}
+            run.optional = {name: table for name, table in tables.items()
+                            if table is not None and len(table["global_step"])}
+            if scalars := read_scalars(folder, FIG5_TAGS):
                 run.optional["scalars"] = scalars
         runs.append(run)
     if not runs:
@@ -216,35 +214,40 @@ def show(value):
     return str(value)
 
 
+def by_row(groups):
+    """[[Group, ...], ...]: the configurations under one row name (exp_name) in one env, each list in label
+    order (the figures' line styles) and the lists in the order their first group comes in `groups`."""
+    rows = defaultdict(list)
+    for g in sorted(groups, key=lambda g: g.label):
+        rows[g.env_id, g.exp_name].append(g)
+    return list(rows.values())
+
+
 def group_runs(runs, include_unfinished=False):
     """[Group] sorted by env, exp_name and label: one per configuration. Raises UsageError when one seed occurs
     twice in a configuration (naming both folders)."""
-    groups = defaultdict(list)
+    configurations = defaultdict(list)
     for run in runs:
-        groups[(run.env_id, run.exp_name, config_key(run.config))].append(run)
-    out = []
-    for (env_id, exp_name, _), members in groups.items():
+        configurations[run.env_id, run.exp_name, config_key(run.config)].append(run)
+    groups = []
+    for (env_id, exp_name, _), members in configurations.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
-        seen = {}
-        for run in members:
-            if run.seed in seen:
-                raise UsageError(f"{seen[run.seed].folder} and {run.folder} are both seed {run.seed} of one "
+        for first, second in pairwise(members):  # sorted: one seed's runs are neighbours
+            if first.seed == second.seed:
+                raise UsageError(f"{first.folder} and {second.folder} are both seed {first.seed} of one "
                                  f"configuration ({env_id}, {exp_name}): a cell counts each seed once; move one "
                                  "of them out of the folder reported")
-            seen[run.seed] = run
-        out.append(Group(env_id, exp_name, members[0].script, members[0].config, members))
+        counted = members if include_unfinished else [r for r in members if r.finished]
+        groups.append(Group(env_id, exp_name, members[0].config, members, counted=counted))
     # two configurations under one row name: label each by the flags where they differ
-    by_row = defaultdict(list)
-    for g in out:
-        by_row[(g.env_id, g.exp_name)].append(g)
-    for (_, exp_name), row in by_row.items():
-        varying = sorted({k for g in row for k in set(g.config) | set(row[0].config)
+    for row in by_row(groups):
+        varying = sorted({k for g in row for k in g.config
                           if len({json.dumps(h.config.get(k), sort_keys=True) for h in row}) > 1})
         for g in row:
             g.differs = {k: g.config.get(k, "(absent)") for k in varying}
-            g.label = exp_name + (f" [{', '.join(f'{k}={show(v)}' for k, v in g.differs.items())}]" if varying else "")
-    for g in out:
-        g.counted = g.runs if include_unfinished else [r for r in g.runs if r.finished]
+            g.label = g.exp_name + (f" [{', '.join(f'{k}={show(v)}' for k, v in g.differs.items())}]"
+                                    if varying else "")
+    for g in groups:
         for r in g.runs:
             if not r.finished:
                 warn(f"{r.folder}: unfinished (last evaluation at step {r.last_step} of {r.total_timesteps}): "
@@ -255,4 +258,4 @@ def group_runs(runs, include_unfinished=False):
         if len(libraries) > 1:
             warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
                  f"({' | '.join(libraries)}); args.json's \"versions\" says which run used which")
-    return sorted(out, key=lambda g: (g.env_id, g.exp_name, g.label))
+    return sorted(groups, key=lambda g: (g.env_id, g.exp_name, g.label))

@@ -75,7 +75,7 @@ def results_table(groups):
         iqm, ci_low, ci_high = iqm_with_ci(scores) if len(scores) else (None, None, None)
         ref = paper_cell(paper, g.env_id, g.exp_name, budget if budget is not None else max(r.last_step for r in runs))
         cells.append({
-            "env_id": g.env_id, "exp_name": g.exp_name, "label": g.label, "script": g.script,
+            "env_id": g.env_id, "exp_name": g.exp_name, "label": g.label, "script": g.config["script"],
             "differs": g.differs, "budget": budget, "seeds": len(counted), "runs_total": len(runs),
             "at_budget": sum(r.finished for r in runs), "left_out": len(runs) - len(counted),
             "steps": min(r.last_step for r in counted) if counted else None,
