@@ -2,12 +2,11 @@
 colour in every figure (grid.VARIANTS), two configurations of one row differ by line style."""
 import hashlib
 import warnings
-from collections import defaultdict
 
 import numpy as np
 
 from aeq_repro.grid import FIG8_ROWS, GRIDS, VARIANTS
-from aeq_repro.runs import FIG5_TAGS
+from aeq_repro.runs import FIG5_TAGS, by_row
 
 PAPER_FIGURE_ROWS = {row for grid in GRIDS.values() for row in grid.variants}
 # other row names: one of these, chosen by a hash of the name (the same in every figure and every call)
@@ -37,35 +36,46 @@ def mean_std_curve(curves):
         return grid, np.nanmean(ys, axis=0), np.nan_to_num(np.nanstd(ys, axis=0, ddof=1))
 
 
-def figure(rows, cols, titles=None):
+def figure(rows, cols, titles=()):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(rows, cols, figsize=(max(6.0, 4.5 * cols), 3.2 * rows), squeeze=False)
-    for k, title in enumerate(titles or []):
-        axes[0, k].set_title(title)
+    for ax, title in zip(axes[0], titles):
+        ax.set_title(title)
     return plt, fig, axes
 
 
-def line_styles(groups):
-    """{id(group): line style}: a row name's configurations in one env get "-", "--", ... in label order."""
-    styles = {}
-    by_row = defaultdict(list)
+def save(plt, fig, path, title):
+    fig.suptitle(title, fontsize="medium")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# A figure's rows: (y label, a run's curve (steps, values), or None where the run has none)
+RETURNS = [("evaluation return", lambda run: (run.steps, run.returns))]
+BIAS = [(label, lambda run, column=column: (run.optional["bias"]["global_step"], run.optional["bias"][column])
+         if "bias" in run.optional else None)
+        for label, column in (("bias", "bias_mean"), ("normalized bias", "normalized_bias_mean"))]
+PENALTY = [(label, lambda run, tag=tag: run.optional.get("scalars", {}).get(tag)) for tag, label in FIG5_TAGS.items()]
+BIAS_FILES = {"aeq_td3": ("fig6_bias_td3.png", "Fig. 6"), "aeq_sac": ("fig7_bias_sac.png", "Fig. 7")}
+
+
+def draw_bands(ax, groups, curve):
+    """One line per group: the mean of curve(run) over its counted runs that have one, with a ± sd band; a row
+    name's configurations get "-", "--", ... in label order."""
+    styles = {id(g): LINE_STYLES[k % len(LINE_STYLES)] for row in by_row(groups) for k, g in enumerate(row)}
     for g in groups:
-        by_row[(g.env_id, g.exp_name)].append(g)
-    for row in by_row.values():
-        for k, g in enumerate(sorted(row, key=lambda g: g.label)):
-            styles[id(g)] = LINE_STYLES[k % len(LINE_STYLES)]
-    return styles
-
-
-def draw_band(ax, group, data, style):
-    x, mean, std = mean_std_curve(data)
-    color = row_color(group.exp_name)
-    ax.plot(x, mean, color=color, linestyle=style,
-            label=f"{group.label} ({len(data)} seed{'s' if len(data) > 1 else ''})")
-    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+        data = [c for c in map(curve, g.counted) if c is not None]
+        if data:
+            x, mean, std = mean_std_curve(data)
+            color = row_color(g.exp_name)
+            ax.plot(x, mean, color=color, linestyle=styles[id(g)],
+                    label=f"{g.label} ({len(data)} seed{'s' if len(data) > 1 else ''})")
+            ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
 
 
 def finish_axes(axes, row_labels, zero_line=False):
@@ -80,38 +90,22 @@ def finish_axes(axes, row_labels, zero_line=False):
                 ax.axhline(0.0, color="black", linewidth=0.8)
 
 
-def save(plt, fig, path, title):
-    fig.suptitle(title, fontsize="medium")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def plot_bands(groups, curves_of, path, row_labels, title, zero_line=False):
-    """One column per env, one row per entry of row_labels, one line per group: the mean over its counted runs
-    of curves_of(run)[row] with a ± std band. Nothing is written when no run has any curve."""
-    curves = [(g, [curves_of(r) for r in g.counted]) for g in groups]
-    curves = [(g, cs) for g, cs in curves if any(cs)]
-    envs = sorted({g.env_id for g, _ in curves})
+def plot_bands(groups, rows, path, title, zero_line=False):
+    """One column per env, one row per entry (label, curve) of `rows`, one band per group (draw_bands). Nothing
+    is written when no run has any curve."""
+    groups = [g for g in groups if any(curve(r) is not None for r in g.counted for _, curve in rows)]
+    envs = sorted({g.env_id for g in groups})
     if not envs:
         return None
-    plt, fig, axes = figure(len(row_labels), len(envs), envs)
-    styles = line_styles([g for g, _ in curves])
-    for g, per_run in curves:
-        for row in range(len(row_labels)):
-            data = [c[row] for c in per_run if c and c[row] is not None]
-            if data:
-                draw_band(axes[row, envs.index(g.env_id)], g, data, styles[id(g)])
-    finish_axes(axes, row_labels, zero_line)
-    return save(plt, fig, path, title)
+    plt, fig, axes = figure(len(rows), len(envs), envs)
+    for k, (_, curve) in enumerate(rows):
+        for col, env in enumerate(envs):
+            draw_bands(axes[k, col], [g for g in groups if g.env_id == env], curve)
+    finish_axes(axes, [label for label, _ in rows], zero_line)
+    return save(plt, fig, path, f"{title}, {BAND}")
 
 
-def return_curve(run):
-    return [(run.steps, run.returns)]
-
-
-def with_references(groups, rows, references):
+def with_references(groups, rows, references=()):
     """The groups of `rows`, and of `references` only in the envs where some group of `rows` is."""
     own = [g for g in groups if g.exp_name in rows]
     envs = {g.env_id for g in own}
@@ -119,95 +113,53 @@ def with_references(groups, rows, references):
 
 
 def plot_paper_curves(groups, out):
-    """Tables 1, 2 and 3's learning curves, each in its own file; [paths written]."""
-    grids = GRIDS
-    table3_own = tuple(v for v in grids["table 3"].variants if v not in ("AEQ-TD3", "TD3"))
-    written = []
-    for name, title, selection in (
-            ("fig1_table1_curves.png", f"Table 1 (Fig. 1): evaluation return, {BAND}",
-             [g for g in groups if g.exp_name in grids["table 1"].variants]),
-            ("fig2_table2_curves.png", f"Table 2 (Fig. 2): evaluation return, {BAND}",
-             [g for g in groups if g.exp_name in grids["table 2"].variants]),
-            ("table3_curves.png", f"Table 3's ablations (Fig. 3's runs): evaluation return, {BAND}",
-             with_references(groups, table3_own, ("AEQ-TD3", "TD3")))):
-        path = plot_bands(selection, return_curve, out / name, ["evaluation return"], title)
-        if path is not None:
-            written.append(path)
-    return written
+    """Tables 1, 2 and 3's learning curves, each in its own file; Table 3's ablations beside AEQ-TD3 and TD3
+    (Fig. 3's reference) where they ran. [paths written]"""
+    references = ("AEQ-TD3", "TD3")
+    ablations = tuple(v for v in GRIDS["table 3"].variants if v not in references)
+    paths = [plot_bands(with_references(groups, rows, refs), RETURNS, out / name, f"{title}: evaluation return")
+             for name, title, rows, refs in (
+                 ("fig1_table1_curves.png", "Table 1 (Fig. 1)", GRIDS["table 1"].variants, ()),
+                 ("fig2_table2_curves.png", "Table 2 (Fig. 2)", GRIDS["table 2"].variants, ()),
+                 ("table3_curves.png", "Table 3's ablations (Fig. 3's runs)", ablations, references))]
+    return [p for p in paths if p is not None]
 
 
 def plot_fig8(groups, path):
     """Fig. 8: per env, (a) beta_b varied with beta_s = 0.5 and (b) beta_s varied with beta_b = 0.5 (by the runs'
     args.json), AEQ-TD3 being the point (0.5, 0.5) of both; TD3's mean final score as a dash-dotted line."""
-    panels = ({}, {})
-    for g in (g for g in groups if g.exp_name in FIG8_ROWS):
-        for k, other in enumerate(("beta_s", "beta_b")):
-            if g.config.get(other) == 0.5:
-                panels[k].setdefault(g.env_id, []).append(g)
-    envs = sorted(set(panels[0]) | set(panels[1]))
+    varied = [g for g in groups if g.exp_name in FIG8_ROWS]
+    envs = sorted({g.env_id for g in varied if 0.5 in (g.config.get("beta_s"), g.config.get("beta_b"))})
     if not envs:
         return None
     plt, fig, axes = figure(len(envs), 2, ["(a) β_b varied, β_s = 0.5", "(b) β_s varied, β_b = 0.5"])
     for row, env in enumerate(envs):
-        centre = [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env]
-        for col in range(2):
-            ax = axes[row, col]
-            members = panels[col].get(env, []) + centre
-            styles = line_styles(members)
-            for g in members:
-                data = [(r.steps, r.returns) for r in g.counted]
-                if data:
-                    draw_band(ax, g, data, styles[id(g)])
+        for ax, fixed in zip(axes[row], ("beta_s", "beta_b")):
+            draw_bands(ax, [g for g in varied if g.env_id == env and g.config.get(fixed) == 0.5]
+                       + [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env], RETURNS[0][1])
             for g in (g for g in groups if g.exp_name == "TD3" and g.env_id == env and g.counted):
                 ax.axhline(np.mean([r.score for r in g.counted]), color=row_color("TD3"), linestyle="-.",
                            label=f"{g.label} final score")
-    finish_axes(axes, ["evaluation return"] * len(envs))
-    for row, env in enumerate(envs):
-        for ax in axes[row]:
-            ax.set_ylabel(f"{env}: evaluation return")
+    finish_axes(axes, [f"{env}: evaluation return" for env in envs])
     return save(plt, fig, path, f"Fig. 8: sensitivity to β_b and β_s, {BAND}")
-
-
-def short(script):
-    return (script or "unknown").removeprefix("aeq_")
-
-
-def by_script(groups):
-    scripts = defaultdict(list)
-    for g in groups:
-        scripts[g.config["script"]].append(g)
-    return sorted(scripts.items(), key=lambda kv: str(kv[0]))
-
-
-BIAS_FILES = {"aeq_td3": ("fig6_bias_td3.png", "Fig. 6"), "aeq_sac": ("fig7_bias_sac.png", "Fig. 7")}
-
-
-def bias_curves(run):
-    b = run.optional.get("bias")
-    return b and [(b["global_step"], b["bias_mean"]), (b["global_step"], b["normalized_bias_mean"])]
-
-
-def penalty_curves(run):
-    s = run.optional.get("scalars")
-    return s and [s.get(tag) for tag in FIG5_TAGS]
 
 
 def plot_per_script(groups, out):
     """One file per script (TD3's and SAC's bias are measured differently) of: the rows in no paper table; Figs.
     6-7, the bias of the ensemble's Q against Monte-Carlo returns, raw and normalized; Fig. 5, the penalty term
     and the ensemble's mean Q. [paths written]"""
-    written = []
-    for script, members in by_script(groups):
-        bias_file, fig = BIAS_FILES.get(script, (f"bias_{short(script)}.png", "bias"))
+    paths = []
+    for script in sorted(dict.fromkeys(g.config["script"] for g in groups), key=str):
+        members = [g for g in groups if g.config["script"] == script]
+        short = (script or "unknown").removeprefix("aeq_")
+        bias_file, fig = BIAS_FILES.get(script, (f"bias_{short}.png", "bias"))
         custom = [g for g in members if g.exp_name not in PAPER_FIGURE_ROWS]
-        for selection, curves, name, rows, title, zero in (
-                (custom, return_curve, f"custom_curves_{short(script)}.png", ["evaluation return"],
-                 f"Rows in no paper table ({script}): evaluation return", False),
-                (members, bias_curves, bias_file, ["bias", "normalized bias"], f"Q bias ({fig}, {script})", True),
-                (members, penalty_curves, f"fig5_penalty_q_{short(script)}.png", list(FIG5_TAGS.values()),
-                 f"Penalty and mean Q (Fig. 5, {script})", False)):
-            written.append(plot_bands(selection, curves, out / name, rows, f"{title}, {BAND}", zero))
-    return [p for p in written if p is not None]
+        paths += [plot_bands(custom, RETURNS, out / f"custom_curves_{short}.png",
+                             f"Rows in no paper table ({script}): evaluation return"),
+                  plot_bands(members, BIAS, out / bias_file, f"Q bias ({fig}, {script})", zero_line=True),
+                  plot_bands(members, PENALTY, out / f"fig5_penalty_q_{short}.png",
+                             f"Penalty and mean Q (Fig. 5, {script})")]
+    return [p for p in paths if p is not None]
 
 
 def plot_familiarity(groups, path):
