@@ -55,13 +55,10 @@ def iqm_with_ci(scores):
 
 
 def budget_text(steps):
-    """2000000 -> 2M, 300000 -> 300k, others as they are."""
-    if steps is None:
-        return "?"
-    for unit, size in (("M", 1_000_000), ("k", 1000)):
-        if steps >= size and steps % size == 0:
-            return f"{steps // size}{unit}"
-    return str(steps)
+    """2000000 -> 2M, 300000 -> 300k, others as they are ("?": no budget recorded)."""
+    if steps is not None and steps >= 1000 and steps % 1000 == 0:
+        return f"{steps // 10**6}M" if steps % 10**6 == 0 else f"{steps // 1000}k"
+    return "?" if steps is None else str(steps)
 
 
 def results_table(groups):
@@ -69,27 +66,22 @@ def results_table(groups):
     paper = paper_results()
     cells = []
     for g in groups:
-        runs, counted = g.runs, g.counted
         budget = g.config.get("total_timesteps")
-        scores = np.array([r.score for r in counted])
-        iqm, ci_low, ci_high = iqm_with_ci(scores) if len(scores) else (None, None, None)
-        ref = paper_cell(paper, g.env_id, g.exp_name, budget if budget is not None else max(r.last_step for r in runs))
+        scores = np.array([r.score for r in g.counted])
+        ref = paper_cell(paper, g.env_id, g.exp_name, max(r.last_step for r in g.runs) if budget is None else budget)
         cells.append({
             "env_id": g.env_id, "exp_name": g.exp_name, "label": g.label, "script": g.config["script"],
-            "differs": g.differs, "budget": budget, "seeds": len(counted), "runs_total": len(runs),
-            "at_budget": sum(r.finished for r in runs), "left_out": len(runs) - len(counted),
-            "steps": min(r.last_step for r in counted) if counted else None,
+            "differs": g.differs, "budget": budget, "seeds": len(g.counted), "runs_total": len(g.runs),
+            "at_budget": sum(r.finished for r in g.runs), "left_out": len(g.runs) - len(g.counted),
+            "steps": min((r.last_step for r in g.counted), default=None),
             # the sample standard deviation (n - 1); the paper does not say which it used
             "score_mean": float(scores.mean()) if len(scores) else None,
             "score_std": float(scores.std(ddof=1)) if len(scores) > 1 else None,
-            "iqm": iqm, "iqm_ci_low": ci_low, "iqm_ci_high": ci_high,
-            "paper_table": ref[0] if ref else None, "paper_steps": ref[1] if ref else None,
-            "paper_mean": ref[2] if ref else None, "paper_std": ref[3] if ref else None,
+            **dict(zip(("iqm", "iqm_ci_low", "iqm_ci_high"), iqm_with_ci(scores) if len(scores) else [None] * 3)),
+            **dict(zip(("paper_table", "paper_steps", "paper_mean", "paper_std"), ref or [None] * 4)),
             "runs": [{"folder": str(r.folder), "seed": r.seed, "score": r.score, "last_step": r.last_step,
-                      "last_return": float(r.returns[-1]),
-                      "total_timesteps": r.total_timesteps, "finished": r.finished, "counted": r in counted,
-                      "versions": r.versions}
-                     for r in runs],
+                      "last_return": float(r.returns[-1]), "total_timesteps": r.total_timesteps,
+                      "finished": r.finished, "counted": r in g.counted, "versions": r.versions} for r in g.runs],
         })
     return cells
 
@@ -107,14 +99,12 @@ def markdown_table(cells):
              f"{MIN_SEEDS_FOR_INTERVAL} seeds] | paper (table, steps: mean ± std) |", "|---|---|---|---|---|---|---|"]
     for c in cells:
         counted = [r["score"] for r in c["runs"] if r["counted"]]
-        if not c["seeds"]:
-            score = iqm = "-"
-        elif c["seeds"] == 1:
-            score, iqm = f"{c['score_mean']:.1f} (one seed)", f"{c['iqm']:.1f} (one seed)"
-        else:
+        score = iqm = f"{c['score_mean']:.1f} (one seed)" if counted else "-"  # the IQM of one score is the score
+        if len(counted) > 1:
             score = f"{c['score_mean']:.1f} ± {c['score_std']:.1f}"
-            iqm = (f"{c['iqm']:.1f} [{c['iqm_ci_low']:.1f}, {c['iqm_ci_high']:.1f}]" if c["iqm_ci_low"] is not None
-                   else f"{c['iqm']:.1f} (range {min(counted):.1f} to {max(counted):.1f})")
+            interval = (f"[{c['iqm_ci_low']:.1f}, {c['iqm_ci_high']:.1f}]" if c["iqm_ci_low"] is not None
+                        else f"(range {min(counted):.1f} to {max(counted):.1f})")
+            iqm = f"{c['iqm']:.1f} {interval}"
         paper = (f"Table {c['paper_table']}, {c['paper_steps']}: {c['paper_mean']:.1f} ± {c['paper_std']:.1f}"
                  if c["paper_table"] is not None else "-")
         lines.append(f"| {c['env_id']} | {c['label']} | {c['seeds']} | {c['steps'] if c['steps'] is not None else '-'} "
