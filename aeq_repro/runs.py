@@ -113,26 +113,11 @@ def read_scalars(folder, tags):
     acc = event_accumulator.EventAccumulator(str(folder), size_guidance={event_accumulator.SCALARS: 0})
     try:
         acc.Reload()
-        available = set(acc.Tags().get("scalars", []))
-        return {tag: (np.array([e.step for e in acc.Scalars(tag)], dtype=float),
-                      np.array([e.value for e in acc.Scalars(tag)], dtype=float))
-                for tag in tags if tag in available}
+        return {tag: tuple(np.array([(e.step, e.value) for e in acc.Scalars(tag)], dtype=float).T)
+                for tag in tags if tag in acc.Tags().get("scalars", [])}
     except Exception as e:  # the reader's errors on a damaged file are not documented: warn, never a traceback
         warn(f"{folder}: TensorBoard events unreadable ({type(e).__name__}: {e})")
         return {}
-
-
-def read_args(folder):
-    """(script, args dict, versions) from args.json, or None with a warning."""
-    try:
-        data = json.loads((folder / "args.json").read_text())
-        args = data["args"]
-        for key in ("env_id", "exp_name", "seed"):
-            args[key]
-        return data.get("script"), args, data.get("versions")
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}): skipped")
-        return None
 
 
 def is_finished(folder, total_timesteps):
@@ -166,52 +151,49 @@ def run_folders(runs_dir):
     return runs
 
 
+def read_run(folder, optional):
+    """The Run of a folder with args.json, or None (warned) when args.json or evaluations.csv is unusable or holds
+    no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
+    try:
+        saved = json.loads((folder / "args.json").read_text())
+        args = saved["args"]
+        env_id, exp_name, seed = str(args["env_id"]), str(args["exp_name"]), args["seed"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}): skipped")
+        return None
+    if not (folder / "evaluations.csv").exists():
+        warn(f"{folder}: no evaluations.csv: skipped")
+        return None
+    evaluations = read_csv(folder / "evaluations.csv", EVALUATION_COLUMNS)
+    if evaluations is None or len(evaluations["global_step"]) == 0:
+        warn(f"{folder}: {'evaluations.csv unusable' if evaluations is None else 'no evaluations yet'}: skipped")
+        return None
+    total = args.get("total_timesteps")
+    config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.get("script")}
+    run = Run(folder, env_id, exp_name, seed, total, config, evaluations["global_step"], evaluations["return_mean"],
+              is_finished(folder, total), versions=saved.get("versions"))
+    if optional:
+        tables = {name: read_csv(folder / f"{name}.csv", columns) for name, columns in OPTIONAL_CSVS.items()
+                  if (folder / f"{name}.csv").exists()}
+        run.optional = {name: t for name, t in tables.items() if t is not None and len(t["global_step"])}
+        if scalars := read_scalars(folder, FIG5_TAGS):
+            run.optional["scalars"] = scalars
+    return run
+
+
 def load_runs(runs_dir, optional=False):
-    """The runs under runs_dir that have at least one evaluation; with optional=True also their bias.csv,
-    familiarity.csv and Fig. 5 scalars. Every folder skipped gets a warning."""
+    """The runs under runs_dir that have at least one evaluation (read_run). Every folder skipped gets a warning."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         raise UsageError(f"{runs_dir} is not a folder")
-    runs = []
-    for folder in run_folders(runs_dir):
-        read = read_args(folder)
-        if read is None:
-            continue
-        script, args, versions = read
-        if not (folder / "evaluations.csv").exists():
-            warn(f"{folder}: no evaluations.csv: skipped")
-            continue
-        evaluations = read_csv(folder / "evaluations.csv", EVALUATION_COLUMNS)
-        if evaluations is None or len(evaluations["global_step"]) == 0:
-            warn(f"{folder}: " + ("evaluations.csv unusable: skipped" if evaluations is None else
-                                  "no evaluations yet: skipped"))
-            continue
-        total = args.get("total_timesteps")
-        config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": script}
-        run = Run(folder, str(args["env_id"]), str(args["exp_name"]), args.get("seed"), total, config,
-                  evaluations["global_step"], evaluations["return_mean"], is_finished(folder, total),
-                  versions=versions)
-        if optional:
-            tables = {name: read_csv(folder / f"{name}.csv", columns) for name, columns in OPTIONAL_CSVS.items()
-                      if (folder / f"{name}.csv").exists()}
-            run.optional = {name: table for name, table in tables.items()
-                            if table is not None and len(table["global_step"])}
-            if scalars := read_scalars(folder, FIG5_TAGS):
-                run.optional["scalars"] = scalars
-        runs.append(run)
+    runs = [run for folder in run_folders(runs_dir) if (run := read_run(folder, optional)) is not None]
     if not runs:
         raise UsageError(f"no run with evaluations under {runs_dir}/")
     return runs
 
 
-def config_key(config):
-    return tuple(sorted((k, json.dumps(v, sort_keys=True)) for k, v in config.items()))
-
-
 def show(value):
-    if isinstance(value, list):
-        return ",".join(map(str, value)) or "()"
-    return str(value)
+    return (",".join(map(str, value)) or "()") if isinstance(value, list) else str(value)
 
 
 def by_row(groups):
@@ -228,7 +210,7 @@ def group_runs(runs, include_unfinished=False):
     twice in a configuration (naming both folders)."""
     configurations = defaultdict(list)
     for run in runs:
-        configurations[run.env_id, run.exp_name, config_key(run.config)].append(run)
+        configurations[run.env_id, run.exp_name, json.dumps(run.config, sort_keys=True)].append(run)
     groups = []
     for (env_id, exp_name, _), members in configurations.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
