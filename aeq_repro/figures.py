@@ -78,16 +78,15 @@ def draw_bands(ax, groups, curve):
             ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
 
 
-def finish_axes(axes, row_labels, zero_line=False):
-    for row, label in enumerate(row_labels):
-        for ax in axes[row]:
-            ax.set_ylabel(label)
-            ax.set_xlabel("environment steps")
-            ax.grid(alpha=0.3)
-            if ax.lines:
-                ax.legend(fontsize="small")
-            if zero_line:
-                ax.axhline(0.0, color="black", linewidth=0.8)
+def finish(ax, ylabel, zero_line=False, legend=True):
+    """Labels and grid; the legend comes before the zero line, which it does not name."""
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if legend and ax.lines:
+        ax.legend(fontsize="small")
+    if zero_line:
+        ax.axhline(0.0, color="black", linewidth=0.8)
 
 
 def plot_bands(groups, rows, path, title, zero_line=False):
@@ -98,10 +97,10 @@ def plot_bands(groups, rows, path, title, zero_line=False):
     if not envs:
         return None
     plt, fig, axes = figure(len(rows), len(envs), envs)
-    for k, (_, curve) in enumerate(rows):
+    for k, (label, curve) in enumerate(rows):
         for col, env in enumerate(envs):
             draw_bands(axes[k, col], [g for g in groups if g.env_id == env], curve)
-    finish_axes(axes, [label for label, _ in rows], zero_line)
+            finish(axes[k, col], label, zero_line)
     return save(plt, fig, path, f"{title}, {BAND}")
 
 
@@ -140,7 +139,7 @@ def plot_fig8(groups, path):
             for g in (g for g in groups if g.exp_name == "TD3" and g.env_id == env and g.counted):
                 ax.axhline(np.mean([r.score for r in g.counted]), color=row_color("TD3"), linestyle="-.",
                            label=f"{g.label} final score")
-    finish_axes(axes, [f"{env}: evaluation return" for env in envs])
+            finish(ax, f"{env}: evaluation return")
     return save(plt, fig, path, f"Fig. 8: sensitivity to β_b and β_s, {BAND}")
 
 
@@ -170,8 +169,7 @@ def plot_familiarity(groups, path):
     if not chosen:
         return None
     cols = min(3, len(chosen))
-    rows = -(-len(chosen) // cols)
-    plt, fig, axes = figure(rows, cols)
+    plt, fig, axes = figure(-(-len(chosen) // cols), cols)
     for k, (g, run) in enumerate(chosen):
         ax = axes.flat[k]
         f = run.optional["familiarity"]
@@ -181,11 +179,7 @@ def plot_familiarity(groups, path):
             at = (f["transition"] == transition) & (f["index"] == index)
             ax.plot(f["global_step"][at], f["familiarity"][at], label=f"transition {int(transition)}")
         ax.set_title(f"{g.env_id}, {g.label}, seed {run.seed}", fontsize="small")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("familiarity F (Eq. 10)")
-        ax.grid(alpha=0.3)
-        if len(lives) <= 10:
-            ax.legend(fontsize="small")
+        finish(ax, "familiarity F (Eq. 10)", legend=len(lives) <= 10)
     for ax in list(axes.flat)[len(chosen):]:
         ax.set_visible(False)
     return save(plt, fig, path, "Familiarity of tracked transitions (Fig. 4)")
