@@ -170,8 +170,7 @@ def plot_familiarity(groups, path):
         return None
     cols = min(3, len(chosen))
     plt, fig, axes = figure(-(-len(chosen) // cols), cols)
-    for k, (g, run) in enumerate(chosen):
-        ax = axes.flat[k]
+    for ax, (g, run) in zip(axes.flat, chosen):
         f = run.optional["familiarity"]
         # a slot refilled after an eviction holds a new transition: each (index, transition) pair is one life
         lives = sorted(set(zip(f["transition"], f["index"])))
@@ -180,6 +179,6 @@ def plot_familiarity(groups, path):
             ax.plot(f["global_step"][at], f["familiarity"][at], label=f"transition {int(transition)}")
         ax.set_title(f"{g.env_id}, {g.label}, seed {run.seed}", fontsize="small")
         finish(ax, "familiarity F (Eq. 10)", legend=len(lives) <= 10)
-    for ax in list(axes.flat)[len(chosen):]:
+    for ax in axes.flat[len(chosen):]:
         ax.set_visible(False)
     return save(plt, fig, path, "Familiarity of tracked transitions (Fig. 4)")

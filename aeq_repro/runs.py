@@ -137,17 +137,15 @@ def run_folders(runs_dir):
     """RUNS_DIR itself and every folder below it with args.json; folders with evaluations.csv or TensorBoard
     events but no args.json are no runs (warned), nor are the earlier attempts scripts/sweep.py moved aside
     (NAME.failed-N, NAME.mismatched-N: the same seed again)."""
-    folders = [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]
     runs = []
-    for d in folders:
+    for d in [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]:
         if not (d / "args.json").exists():
             if (d / "evaluations.csv").exists() or any(d.glob("events.out.tfevents.*")):
                 warn(f"{d}: no args.json: not a run, skipped")
-            continue
-        if d != runs_dir and MOVED_ASIDE.search(d.name):
+        elif d != runs_dir and MOVED_ASIDE.search(d.name):
             warn(f"{d}: an earlier attempt that scripts/sweep.py moved aside: skipped")
-            continue
-        runs.append(d)
+        else:
+            runs.append(d)
     return runs
 
 
