@@ -55,8 +55,12 @@ def save(plt, fig, path, title):
     return path
 
 
+def returns(run):
+    return run.steps, run.returns
+
+
 # A figure's rows: (y label, a run's curve (steps, values), or None where the run has none)
-RETURNS = [("evaluation return", lambda run: (run.steps, run.returns))]
+RETURNS = [("evaluation return", returns)]
 BIAS = [(label, lambda run, column=column: (run.optional["bias"]["global_step"], run.optional["bias"][column])
          if "bias" in run.optional else None)
         for label, column in (("bias", "bias_mean"), ("normalized bias", "normalized_bias_mean"))]
@@ -135,7 +139,7 @@ def plot_fig8(groups, path):
     for row, env in enumerate(envs):
         for ax, fixed in zip(axes[row], ("beta_s", "beta_b")):
             draw_bands(ax, [g for g in varied if g.env_id == env and g.config.get(fixed) == 0.5]
-                       + [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env], RETURNS[0][1])
+                       + [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env], returns)
             for g in (g for g in groups if g.exp_name == "TD3" and g.env_id == env and g.counted):
                 ax.axhline(np.mean([r.score for r in g.counted]), color=row_color("TD3"), linestyle="-.",
                            label=f"{g.label} final score")

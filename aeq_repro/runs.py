@@ -196,7 +196,7 @@ def show(value):
 
 def by_row(groups):
     """[[Group, ...], ...]: the configurations under one row name (exp_name) in one env, each list in label
-    order (the figures' line styles) and the lists in the order their first group comes in `groups`."""
+    order (the figures' line styles)."""
     rows = defaultdict(list)
     for g in sorted(groups, key=lambda g: g.label):
         rows[g.env_id, g.exp_name].append(g)
