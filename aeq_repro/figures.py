@@ -117,15 +117,14 @@ def with_references(groups, rows, references=()):
 
 def plot_paper_curves(groups, out):
     """Tables 1, 2 and 3's learning curves, each in its own file; Table 3's ablations beside AEQ-TD3 and TD3
-    (Fig. 3's reference) where they ran. [paths written]"""
+    (Fig. 3's reference) where they ran. [each file's path, None where it had no runs]"""
     references = ("AEQ-TD3", "TD3")
     ablations = tuple(v for v in GRIDS["table 3"].variants if v not in references)
-    paths = [plot_bands(with_references(groups, rows, refs), RETURNS, out / name, f"{title}: evaluation return")
-             for name, title, rows, refs in (
-                 ("fig1_table1_curves.png", "Table 1 (Fig. 1)", GRIDS["table 1"].variants, ()),
-                 ("fig2_table2_curves.png", "Table 2 (Fig. 2)", GRIDS["table 2"].variants, ()),
-                 ("table3_curves.png", "Table 3's ablations (Fig. 3's runs)", ablations, references))]
-    return [p for p in paths if p is not None]
+    return [plot_bands(with_references(groups, rows, refs), RETURNS, out / name, f"{title}: evaluation return")
+            for name, title, rows, refs in (
+                ("fig1_table1_curves.png", "Table 1 (Fig. 1)", GRIDS["table 1"].variants, ()),
+                ("fig2_table2_curves.png", "Table 2 (Fig. 2)", GRIDS["table 2"].variants, ()),
+                ("table3_curves.png", "Table 3's ablations (Fig. 3's runs)", ablations, references))]
 
 
 def plot_fig8(groups, path):
@@ -150,7 +149,7 @@ def plot_fig8(groups, path):
 def plot_per_script(groups, out):
     """One file per script (TD3's and SAC's bias are measured differently) of: the rows in no paper table; Figs.
     6-7, the bias of the ensemble's Q against Monte-Carlo returns, raw and normalized; Fig. 5, the penalty term
-    and the ensemble's mean Q. [paths written]"""
+    and the ensemble's mean Q. [each file's path, None where it had no runs]"""
     paths = []
     for script in sorted(dict.fromkeys(g.config["script"] for g in groups), key=str):
         members = [g for g in groups if g.config["script"] == script]
@@ -162,7 +161,7 @@ def plot_per_script(groups, out):
                   plot_bands(members, BIAS, out / bias_file, f"Q bias ({fig}, {script})", zero_line=True),
                   plot_bands(members, PENALTY, out / f"fig5_penalty_q_{short}.png",
                              f"Penalty and mean Q (Fig. 5, {script})")]
-    return [p for p in paths if p is not None]
+    return paths
 
 
 def plot_familiarity(groups, path):
