@@ -26,11 +26,10 @@ def mean_std_curve(curves):
     """(x, mean, std) over curves [(x, y), ...]: each is interpolated onto the union of their x within its own
     range, so seeds evaluated at other steps, or runs still in progress, average where they have data."""
     grid = np.unique(np.concatenate([x for x, _ in curves]))
-    ys = np.full((len(curves), len(grid)), np.nan)
-    for k, (x, y) in enumerate(curves):
+    ys = []
+    for x, y in curves:
         x, first = np.unique(x, return_index=True)
-        inside = (grid >= x[0]) & (grid <= x[-1])
-        ys[k, inside] = np.interp(grid[inside], x, np.asarray(y)[first])
+        ys.append(np.interp(grid, x, np.asarray(y)[first], left=np.nan, right=np.nan))
     with warnings.catch_warnings():  # a step that one curve has: its sd is undefined, drawn as 0
         warnings.simplefilter("ignore", RuntimeWarning)
         return grid, np.nanmean(ys, axis=0), np.nan_to_num(np.nanstd(ys, axis=0, ddof=1))
