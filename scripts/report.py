@@ -43,7 +43,8 @@ def main(argv=None):
     parser.add_argument("--out", metavar="DIR", type=Path, help="write results.md and the figures into DIR")
     parser.add_argument("--format", choices=["markdown", "csv"], default="markdown",
                         help="how the table is printed to stdout")
-    parser.add_argument("--json", metavar="FILE", type=Path, help="also write the table's numbers, and each run's, as JSON")
+    parser.add_argument("--json", metavar="FILE", type=Path,
+                        help="also write the table's numbers, and each run's, as JSON")
     parser.add_argument("--include-unfinished", action="store_true",
                         help="count the runs without final.json (in progress or stopped) in the cells and plots")
     args = parser.parse_args(argv)
