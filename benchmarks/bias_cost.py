@@ -4,7 +4,7 @@
     python benchmarks/bias_cost.py --states 8 --horizon 10 --train-steps 5 --rounds 1   # smoke run
 
 HalfCheetah-v5 never terminates, so every rollout runs the whole horizon: the most a measurement can cost.
-One measurement and one chunk of AEQ-TD3 learning-phase steps (benchmarks/speed.py's Runner) alternate in
+One measurement and one chunk of AEQ-TD3 learning-phase steps (benchmarks/speed.py's TD3Runner) alternate in
 interleaved rounds; the fraction reported is the median measurement's seconds over the seconds that
 --frequency training steps take at the median training rate, by the wall clock and by this process's CPU time.
 """
@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 import aeq_td3  # noqa: E402
 from aeq_utils.bias import BIAS_HORIZON, RestoredStateBiasMeter  # noqa: E402
 from aeq_utils.sim_state import sim_state_size  # noqa: E402
-from benchmarks.speed import ENV_ID, Runner, interleaved, machine  # noqa: E402
+from benchmarks.speed import ENV_ID, TD3Runner, interleaved, machine  # noqa: E402
 
 
 def measured_buffer(num, seed, device):
@@ -55,7 +55,7 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
-    runner = Runner("ensemble", args.num_q, "aeq", device, args.seed, prefill=args.prefill, buffer_size=100_000)
+    runner = TD3Runner("ensemble", args.num_q, "aeq", device, args.seed, prefill=args.prefill, buffer_size=100_000)
     rb = measured_buffer(args.prefill, args.seed, device)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

@@ -98,10 +98,10 @@ def per_call_ms(fn, clock, calls=20, rounds=7):
 
 def step_matmuls(steps, num_q, clock):
     """The time of each batched matmul (torch.bmm, torch.baddbmm: all the critics' matmuls) inside `steps`
-    learning-phase steps of AEQ-TD3 on HalfCheetah (benchmarks/speed.py's Runner), by `clock`, grouped by shapes
+    learning-phase steps of AEQ-TD3 on HalfCheetah (benchmarks/speed.py's TD3Runner), by `clock`, grouped by shapes
     (T: a transposed operand), against the whole step."""
-    from benchmarks.speed import Runner
-    runner = Runner("ensemble", num_q, "aeq", torch.device("cpu"), seed=1, prefill=2000, buffer_size=100_000)
+    from benchmarks.speed import TD3Runner
+    runner = TD3Runner("ensemble", num_q, "aeq", torch.device("cpu"), seed=1, prefill=2000, buffer_size=100_000)
     runner.run(10)
     spent, originals = collections.defaultdict(lambda: [0, 0.0]), {name: getattr(torch, name) for name in ("bmm", "baddbmm")}
 

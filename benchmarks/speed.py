@@ -37,6 +37,12 @@ ENV_ID = "HalfCheetah-v5"
 # with other jobs counts only this process's work (with --threads 1, one core's)
 CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
 clock = CLOCK["wall"]
+
+
+def sync(device):
+    """Waits for the work queued on a GPU, so that a clock read after it counts that work."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
 STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
              "aeq/familiarity", "aeq/penalty")
@@ -404,88 +410,82 @@ def scripts_at(rev):
 
 
 class Runner:
-    """One variant's env, replay buffer, agent and current observation, persisting across rounds. `script` is
-    the module whose AEQTD3, ReplayBuffer and step_env the ensemble variant runs (aeq_td3, or an older one)."""
+    """One variant's env, replay buffer, agent and current observation, persisting across rounds: the setup and
+    the loop both scripts share. TD3Runner and SACRunner say what differs, the action and the learning step.
+    `script` is the module whose Args, make_env, ReplayBuffer and step_env it runs (aeq_td3 or aeq_sac, or an
+    older revision's); `agent_class` its ensemble agent or a loop baseline; `fields` the Args beside num_q."""
 
-    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3,
-                 name=None):
-        self.name = name or impl + (f"+compile({compile_mode})" if compile_mode else "")
-        self.impl, self.num_q = impl, num_q
-        self.args = script.Args(num_q=num_q, q_target=q_target, seed=seed, buffer_size=buffer_size)
+    def __init__(self, script, agent_class, num_q, device, seed, prefill, buffer_size, **fields):
+        self.num_q, self.device = num_q, device
+        self.args = script.Args(num_q=num_q, seed=seed, buffer_size=buffer_size, **fields)
         torch.manual_seed(seed)
         self.env = script.make_env(ENV_ID, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
-        cls = script.AEQTD3 if impl == "ensemble" else LoopAEQTD3
         low, high = self.env.action_space.low, self.env.action_space.high
-        self.agent = cls(self.args, obs_dim, act_dim, low, high, device)
-        if compile_mode:
-            self.agent.update_critics = torch.compile(self.agent.update_critics, mode=compile_mode)
-            self.agent.update_actor = torch.compile(self.agent.update_actor, mode=compile_mode)
-            self.agent.update_targets = torch.compile(self.agent.update_targets, mode=compile_mode)
+        self.agent = agent_class(self.args, obs_dim, act_dim, low, high, device)
         self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.step_env, self.device = script.step_env, device
+        self.step_env = script.step_env
         self.obs, _ = self.env.reset(seed=seed)
         for _ in range(prefill):  # uniformly random actions, as before learning_starts
             self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+
+    def run(self, steps):
+        """`steps` learning-phase environment steps of the script's train loop (act, env step, learn), minus
+        logging. Returns environment steps per second."""
+        start = clock()
+        for _ in range(steps):
+            with torch.no_grad():
+                action = self.act(torch.as_tensor(self.obs, dtype=torch.float32, device=self.device)[None])
+            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
+            self.learn()
+        sync(self.device)
+        return steps / (clock() - start)
+
+
+class TD3Runner(Runner):
+    """aeq_td3.train's learning phase: the actor's action plus exploration noise; after each environment step
+    one sample(256) and update_critics, and every policy_frequency-th step update_actor and update_targets.
+    `impl` "ensemble" runs the script's AEQTD3 (with compile_mode, its updates under torch.compile), "loop"
+    LoopAEQTD3."""
+
+    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3):
+        super().__init__(script, script.AEQTD3 if impl == "ensemble" else LoopAEQTD3, num_q, device, seed, prefill,
+                         buffer_size, q_target=q_target)
+        if compile_mode:
+            for update in ("update_critics", "update_actor", "update_targets"):
+                setattr(self.agent, update, torch.compile(getattr(self.agent, update), mode=compile_mode))
         self.step = 0
 
-    def run(self, steps):
-        """`steps` learning-phase steps of aeq_td3.train (act, env step, sample, updates), minus logging.
-        Returns steps per second."""
-        agent, args, device = self.agent, self.args, self.device
-        start = clock()
-        for _ in range(steps):
-            with torch.no_grad():
-                action = agent.actor(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])[0]
-                action += torch.randn_like(action) * agent.actor.action_scale * args.exploration_noise
-                action = action.clamp(agent.action_low, agent.action_high).cpu().numpy()
-            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
-            data = self.rb.sample(args.batch_size)
-            agent.update_critics(data)
-            if self.step % args.policy_frequency == 0:
-                agent.update_actor(data)
-                agent.update_targets()
-            self.step += 1
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        return steps / (clock() - start)
+    def act(self, obs):
+        agent = self.agent
+        action = agent.actor(obs)[0]
+        action += torch.randn_like(action) * agent.actor.action_scale * self.args.exploration_noise
+        return action.clamp(agent.action_low, agent.action_high).cpu().numpy()
+
+    def learn(self):
+        data = self.rb.sample(self.args.batch_size)
+        self.agent.update_critics(data)
+        if self.step % self.args.policy_frequency == 0:
+            self.agent.update_actor(data)
+            self.agent.update_targets()
+        self.step += 1
 
 
-class SACRunner:
-    """Runner's counterpart for AEQ-SAC: one variant's env, buffer and agent; a step is one environment step and
-    its G updates."""
+class SACRunner(Runner):
+    """aeq_sac.train's learning phase: an action sampled from the policy; after each environment step its G
+    updates (sac_learning_step). `impl` "ensemble" runs the script's AEQSAC, "loop" LoopAEQSAC."""
 
-    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac, name=None):
-        self.name, self.num_q = name or f"sac-{impl}", num_q
-        self.args = script.Args(num_q=num_q, utd_ratio=utd_ratio, policy_frequency=utd_ratio, seed=seed,
-                                buffer_size=buffer_size)
-        torch.manual_seed(seed)
-        self.env = script.make_env(ENV_ID, seed)()
-        obs_dim = int(np.prod(self.env.observation_space.shape))
-        act_dim = int(np.prod(self.env.action_space.shape))
-        cls = script.AEQSAC if impl == "ensemble" else LoopAEQSAC
-        self.agent = cls(self.args, obs_dim, act_dim, self.env.action_space.low, self.env.action_space.high, device)
-        self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.step_env, self.device = script.step_env, device
-        self.obs, _ = self.env.reset(seed=seed)
-        for _ in range(prefill):
-            self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac):
+        super().__init__(script, script.AEQSAC if impl == "ensemble" else LoopAEQSAC, num_q, device, seed, prefill,
+                         buffer_size, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
 
-    def run(self, steps):
-        """`steps` learning-phase environment steps of aeq_sac.train (act, env step, G updates), minus logging.
-        Returns environment steps per second."""
-        agent, args, device = self.agent, self.args, self.device
-        start = clock()
-        for _ in range(steps):
-            with torch.no_grad():
-                obs = torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None]
-                action = agent.actor.get_action(obs)[0][0].cpu().numpy()
-            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
-            sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        return steps / (clock() - start)
+    def act(self, obs):
+        return self.agent.actor.get_action(obs)[0][0].cpu().numpy()
+
+    def learn(self):
+        args = self.args
+        sac_learning_step(self.agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
 
 
 def matmul_flops(fn):
@@ -505,14 +505,14 @@ class BmmPeak:
         self.out = torch.empty(num_q, batch, hidden, device=device)
         self.flops = 2 * num_q * batch * hidden * hidden
         self.calls = max(1, round(gflop_per_call * 1e9 / self.flops))  # about 0.1 s per round at 100 GFLOP/s
-        self.sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+        self.device = torch.device(device)
 
     def __call__(self):
-        self.sync()
+        sync(self.device)
         start = clock()
         for _ in range(self.calls):
             torch.bmm(self.a, self.w, out=self.out)
-        self.sync()
+        sync(self.device)
         return self.calls * self.flops / (clock() - start) / 1e9
 
 
@@ -579,23 +579,22 @@ def filled_buffer(capacity, size, obs_dim, act_dim, device, seed):
     return rb
 
 
-def time_calls(fn, calls, sync):
+def time_calls(fn, calls, device):
     start = clock()
     for _ in range(calls):
         fn()
-    sync()
+    sync(device)
     return (clock() - start) / calls * 1e6  # microseconds per call, by the --clock chosen
 
 
 def bench_sample(args, device):
     """Median microseconds per call of rb.sample(256) (and optionally the O(size) variant) on capacity-1e6
     buffers (HalfCheetah's shapes) holding SAMPLE_SIZES transitions, all timed in interleaved rounds."""
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     buffers = [filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)]
     methods = [("ReplayBuffer.sample(256)", ReplayBuffer.sample)]
     if args.sample_full_max:
         methods.append(("sample with max over all stored counts, O(size)", sample_full_max))
-    funcs = [lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, sync)
+    funcs = [lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, device)
              for _, fn in methods for rb in buffers]
     res = [statistics.median(r) for r in interleaved(funcs, args.sample_rounds, warmup=1)]
     k = len(buffers)
@@ -658,16 +657,18 @@ def main(argv=None):
 
     old = scripts_at(args.against) if args.against else None
     impls = ["ensemble", "loop"] + (["compile"] if args.compile else []) + (["old"] if old else [])
-    runners, flops, peak_n = [], [], []
+    runners, flops, peak_n, names = [], [], [], []
     for n in args.num_q:
         for impl in impls:
             compile_mode = args.compile if impl == "compile" else None
             if impl == "old":
-                runners.append(Runner("ensemble", n, td3_target(n), device, args.seed, args.prefill, args.buffer_size,
-                                      script=old["aeq_td3"], name=f"ensemble@{args.against}"))
+                runners.append(TD3Runner("ensemble", n, td3_target(n), device, args.seed, args.prefill,
+                                         args.buffer_size, script=old["aeq_td3"]))
+                names.append(f"ensemble@{args.against} N={n}")
                 continue
-            runners.append(Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
-                                  args.prefill, args.buffer_size, compile_mode))
+            runners.append(TD3Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
+                                     args.prefill, args.buffer_size, compile_mode))
+            names.append(("ensemble" + f"+compile({compile_mode})" if compile_mode else impl) + f" N={n}")
         # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
         flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
         peak_n.append(n)
@@ -675,15 +676,17 @@ def main(argv=None):
     for n in args.sac_num_q:
         sac_runners += [SACRunner(impl, n, args.sac_utd, device, args.seed, args.prefill, args.buffer_size)
                         for impl in ("ensemble", "loop")]
+        names += [f"sac-ensemble N={n}", f"sac-loop N={n}"]
         if old:
             sac_runners.append(SACRunner("ensemble", n, args.sac_utd, device, args.seed, args.prefill,
-                                         args.buffer_size, script=old["aeq_sac"], name=f"sac-ensemble@{args.against}"))
+                                         args.buffer_size, script=old["aeq_sac"]))
+            names.append(f"sac-ensemble@{args.against} N={n}")
         flops.append(matmul_flops(lambda r=sac_runners[-sac_impls]: r.run(1)))
         peak_n.append(n)
     peaks = {n: BmmPeak(n, device) for n in peak_n}
     funcs = ([lambda r=r: r.run(args.steps) for r in runners] + [lambda r=r: r.run(args.sac_steps) for r in sac_runners]
              + list(peaks.values()))
-    names = ([f"{r.name} N={r.num_q}" for r in runners + sac_runners] + [f"bmm GFLOP/s N={n}" for n in peaks])
+    names += [f"bmm GFLOP/s N={n}" for n in peaks]
     t0 = time.perf_counter()
     print("steps/s per round, in the order " + ", ".join(names), file=sys.stderr)
     measured = interleaved(funcs, args.rounds, warmup=1, progress=True)
