@@ -74,13 +74,13 @@ def main(argv=None):
 
         measurement = lambda: timed(lambda: meter.measure(runner.agent, rb))  # noqa: E731
         training = lambda: timed(lambda: runner.run(args.train_steps))  # noqa: E731
-        measured, trained = interleaved([measurement, training], args.rounds, warmup=0)
+        rounds = interleaved({"measurement": measurement, "training": training}, args.rounds, warmup=0)
         meter.close()
     result = {"machine": machine(), "device": str(device), "env": ENV_ID, "states": args.states,
               "horizon": args.horizon, "num_q": args.num_q, "frequency": args.frequency, "meter_setup_s": setup_s}
     for k, clock in enumerate(("wall", "cpu")):
-        measure_s = statistics.median(m[k] for m in measured)
-        train_s = statistics.median(t[k] for t in trained) / args.train_steps * args.frequency
+        measure_s = statistics.median(m[k] for m in rounds["measurement"])
+        train_s = statistics.median(t[k] for t in rounds["training"]) / args.train_steps * args.frequency
         result[clock] = {"measure_s": measure_s, "measure_env_steps_per_s": args.states * args.horizon / measure_s,
                          "train_sps": args.frequency / train_s, "train_s_between": train_s,
                          "fraction": measure_s / train_s}

@@ -10,6 +10,7 @@ and the table reports each variant's median and the ratio of medians, which is w
 """
 import argparse
 import copy
+import functools
 import importlib.util
 import json
 import os
@@ -546,18 +547,18 @@ def td3_target(num_q):
 
 
 def interleaved(funcs, rounds, warmup, progress=False):
-    """Calls each of `funcs` once per round, reversing the order every other round; returns their results
-    (after `warmup` uncounted rounds) as lists."""
-    results = [[] for _ in funcs]
-    order = list(range(len(funcs)))
+    """Calls each of `funcs` (a dict) once per round, in its order and reversed every other round; returns each
+    one's results after `warmup` uncounted rounds, a list under the same key."""
+    results = {key: [] for key in funcs}
+    order = list(funcs)
     for r in range(warmup + rounds):
-        for i in order if r % 2 == 0 else order[::-1]:
-            value = funcs[i]()
+        for key in order if r % 2 == 0 else order[::-1]:
+            value = funcs[key]()
             if r >= warmup:
-                results[i].append(value)
+                results[key].append(value)
         if progress:
             print(f"  round {r + 1}/{warmup + rounds}{' (warm-up)' if r < warmup else ''}: "
-                  + ", ".join(f"{v[-1]:.1f}" if v else "-" for v in results), file=sys.stderr, flush=True)
+                  + ", ".join(f"{v[-1]:.1f}" if v else "-" for v in results.values()), file=sys.stderr, flush=True)
     return results
 
 
@@ -590,15 +591,14 @@ def time_calls(fn, calls, device):
 def bench_sample(args, device):
     """Median microseconds per call of rb.sample(256) (and optionally the O(size) variant) on capacity-1e6
     buffers (HalfCheetah's shapes) holding SAMPLE_SIZES transitions, all timed in interleaved rounds."""
-    buffers = [filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)]
-    methods = [("ReplayBuffer.sample(256)", ReplayBuffer.sample)]
+    buffers = {n: filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)}
+    methods = {"ReplayBuffer.sample(256)": ReplayBuffer.sample}
     if args.sample_full_max:
-        methods.append(("sample with max over all stored counts, O(size)", sample_full_max))
-    funcs = [lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, device)
-             for _, fn in methods for rb in buffers]
-    res = [statistics.median(r) for r in interleaved(funcs, args.sample_rounds, warmup=1)]
-    k = len(buffers)
-    return [{"method": name, "us": dict(zip(SAMPLE_SIZES, res[i * k:(i + 1) * k]))} for i, (name, _) in enumerate(methods)]
+        methods["sample with max over all stored counts, O(size)"] = sample_full_max
+    funcs = {(name, n): lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, device)
+             for name, fn in methods.items() for n, rb in buffers.items()}
+    us = interleaved(funcs, args.sample_rounds, warmup=1)
+    return [{"method": name, "us": {n: statistics.median(us[name, n]) for n in buffers}} for name in methods]
 
 
 def machine():
@@ -656,58 +656,61 @@ def main(argv=None):
         print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
 
     old = scripts_at(args.against) if args.against else None
-    impls = ["ensemble", "loop"] + (["compile"] if args.compile else []) + (["old"] if old else [])
-    runners, flops, peak_n, names = [], [], [], []
+    runners = {}  # (agent, N) -> its variants by name, in the order each round runs them
+    flops = {}  # (agent, N) -> the matmul FLOPs of one environment step, counted over the ensemble's steps
     for n in args.num_q:
-        for impl in impls:
-            compile_mode = args.compile if impl == "compile" else None
-            if impl == "old":
-                runners.append(TD3Runner("ensemble", n, td3_target(n), device, args.seed, args.prefill,
-                                         args.buffer_size, script=old["aeq_td3"]))
-                names.append(f"ensemble@{args.against} N={n}")
-                continue
-            runners.append(TD3Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
-                                     args.prefill, args.buffer_size, compile_mode))
-            names.append(("ensemble" + f"+compile({compile_mode})" if compile_mode else impl) + f" N={n}")
-        # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
-        flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
-        peak_n.append(n)
-    sac_runners, sac_impls = [], 3 if old else 2
-    for n in args.sac_num_q:
-        sac_runners += [SACRunner(impl, n, args.sac_utd, device, args.seed, args.prefill, args.buffer_size)
-                        for impl in ("ensemble", "loop")]
-        names += [f"sac-ensemble N={n}", f"sac-loop N={n}"]
+        make = functools.partial(TD3Runner, num_q=n, q_target=td3_target(n), device=device, seed=args.seed,
+                                 prefill=args.prefill, buffer_size=args.buffer_size)
+        variants = runners["td3", n] = {"ensemble": make("ensemble"), "loop": make("loop")}
+        if args.compile:
+            variants["compiled"] = make("ensemble", compile_mode=args.compile)
         if old:
-            sac_runners.append(SACRunner("ensemble", n, args.sac_utd, device, args.seed, args.prefill,
-                                         args.buffer_size, script=old["aeq_sac"]))
-            names.append(f"sac-ensemble@{args.against} N={n}")
-        flops.append(matmul_flops(lambda r=sac_runners[-sac_impls]: r.run(1)))
-        peak_n.append(n)
-    peaks = {n: BmmPeak(n, device) for n in peak_n}
-    funcs = ([lambda r=r: r.run(args.steps) for r in runners] + [lambda r=r: r.run(args.sac_steps) for r in sac_runners]
-             + list(peaks.values()))
-    names += [f"bmm GFLOP/s N={n}" for n in peaks]
+            variants["old"] = make("ensemble", script=old["aeq_td3"])
+        # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
+        flops["td3", n] = matmul_flops(lambda: variants["ensemble"].run(2)) / 2
+    for n in args.sac_num_q:
+        make = functools.partial(SACRunner, num_q=n, utd_ratio=args.sac_utd, device=device, seed=args.seed,
+                                 prefill=args.prefill, buffer_size=args.buffer_size)
+        variants = runners["sac", n] = {"ensemble": make("ensemble"), "loop": make("loop")}
+        if old:
+            variants["old"] = make("ensemble", script=old["aeq_sac"])
+        flops["sac", n] = matmul_flops(lambda: variants["ensemble"].run(1))
+    steps = {"td3": args.steps, "sac": args.sac_steps}
+    funcs = {(agent, n, variant): functools.partial(runner.run, steps[agent])
+             for (agent, n), variants in runners.items() for variant, runner in variants.items()}
+    funcs.update({("bmm", n, "peak"): BmmPeak(n, device) for n in [*args.num_q, *args.sac_num_q]})
+    shown = {"compiled": f"ensemble+compile({args.compile})", "old": f"ensemble@{args.against}",
+             "peak": "bmm GFLOP/s"}
+    names = [("sac-" if agent == "sac" else "") + shown.get(variant, variant) + f" N={n}"
+             for agent, n, variant in funcs]
     t0 = time.perf_counter()
     print("steps/s per round, in the order " + ", ".join(names), file=sys.stderr)
     measured = interleaved(funcs, args.rounds, warmup=1, progress=True)
-    sps, sac_sps = measured[:len(runners)], measured[len(runners):len(runners) + len(sac_runners)]
-    peak_all = dict(zip(peaks, measured[len(runners) + len(sac_runners):]))
     elapsed = time.perf_counter() - t0
 
-    def config_row(j, n, block):
-        med = [statistics.median(b) for b in block]
-        peak = statistics.median(peak_all[n])
-        return {"num_q": n, "ensemble_sps": med[0], "loop_sps": med[1], "ratio": med[0] / med[1],
-                "ensemble_all": block[0], "loop_all": block[1],
-                "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[n],
-                "limit_sps": peak * 1e9 / flops[j],
-                "ensemble_roofline": roofline(block[0], flops[j], peak_all[n]),
-                "loop_roofline": roofline(block[1], flops[j], peak_all[n])}
+    def config_row(agent, n, **fields):
+        """A table row's numbers, built from the variants' per-round steps/s by name."""
+        sps = {variant: measured[agent, n, variant] for variant in runners[agent, n]}
+        med = {variant: statistics.median(rounds) for variant, rounds in sps.items()}
+        peak_all, step_flops = measured["bmm", n, "peak"], flops[agent, n]
+        peak = statistics.median(peak_all)
+        row = {"num_q": n, "ensemble_sps": med["ensemble"], "loop_sps": med["loop"],
+               "ratio": med["ensemble"] / med["loop"], "ensemble_all": sps["ensemble"], "loop_all": sps["loop"],
+               "matmul_gflop_per_step": step_flops / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all,
+               "limit_sps": peak * 1e9 / step_flops,
+               "ensemble_roofline": roofline(sps["ensemble"], step_flops, peak_all),
+               "loop_roofline": roofline(sps["loop"], step_flops, peak_all), **fields}
+        if "compiled" in sps:
+            row.update(compiled_sps=med["compiled"], compiled_ratio=med["compiled"] / med["ensemble"],
+                       compiled_all=sps["compiled"])
+        if "old" in sps:
+            row.update(old_sps=med["old"], old_ratio=med["ensemble"] / med["old"], old_all=sps["old"])
+        return row
 
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
                "checks": checks, "sps": [], "sac": [], "sample": []}
     print(f"\nmachine: {machine()}, {elapsed:.0f} s of interleaved rounds")
-    if runners:
+    if args.num_q:
         print(f"\nAEQ-TD3: learning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
               f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
               f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps:\n")
@@ -716,35 +719,27 @@ def main(argv=None):
                 + (f" ensemble@{args.against} SPS | ensemble / ensemble@{args.against} |" if old else ""))
         print(head)
         print("|" + "---|" * (head.count("|") - 1))
-    for j, n in enumerate(args.num_q):
-        block = sps[j * len(impls):(j + 1) * len(impls)]
-        row = {**config_row(j, n, block), "q_target": td3_target(n)}
+    for n in args.num_q:
+        row = config_row("td3", n, q_target=td3_target(n))
         line = f"| {n} | {row['ensemble_sps']:.0f} | {row['loop_sps']:.0f} | {row['ratio']:.2f}x |"
         if args.compile:
-            compiled = statistics.median(block[2])
-            row.update(compiled_sps=compiled, compiled_ratio=compiled / row["ensemble_sps"], compiled_all=block[2])
-            line += f" {compiled:.0f} | {row['compiled_ratio']:.2f}x |"
+            line += f" {row['compiled_sps']:.0f} | {row['compiled_ratio']:.2f}x |"
         if old:
-            before = statistics.median(block[-1])
-            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
-            line += f" {before:.0f} | {row['old_ratio']:.2f}x |"
+            line += f" {row['old_sps']:.0f} | {row['old_ratio']:.2f}x |"
         print(line)
         results["sps"].append(row)
-    if sac_runners:
+    if args.sac_num_q:
         print(f"\nAEQ-SAC: learning-phase environment steps/s on {ENV_ID} (act + env step + G = {args.sac_utd} x "
               f"(sample(256) + critic update + target update), policy and alpha at the last), median of {args.rounds} "
               f"interleaved rounds of {args.sac_steps} environment steps:\n")
         print("| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |"
               + (f" ensemble@{args.against} | ensemble / ensemble@{args.against} |" if old else ""))
         print("|---|---|---|---|---|" + ("---|---|" if old else ""))
-    for k, n in enumerate(args.sac_num_q):
-        block = sac_sps[sac_impls * k:sac_impls * (k + 1)]
-        row = {**config_row(len(args.num_q) + k, n, block), "utd_ratio": args.sac_utd}
+    for n in args.sac_num_q:
+        row = config_row("sac", n, utd_ratio=args.sac_utd)
         line = f"| {n} | {args.sac_utd} | {row['ensemble_sps']:.2f} | {row['loop_sps']:.2f} | {row['ratio']:.2f}x |"
         if old:
-            before = statistics.median(block[-1])
-            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
-            line += f" {before:.2f} | {row['old_ratio']:.2f}x |"
+            line += f" {row['old_sps']:.2f} | {row['old_ratio']:.2f}x |"
         print(line)
         results["sac"].append(row)
     print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]]
