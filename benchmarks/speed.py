@@ -243,11 +243,7 @@ def compare_sac_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, 
     Both run in `dtype`: in float64 the two orders of summation agree to ~1e-14, so the check is tight on any
     CPU; in float32 its tolerance (see `tolerances`) is too loose to say much. Raises AssertionError beyond it."""
     args = aeq_sac.Args(num_q=num_q, q_target=q_target, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
-    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
-    torch.manual_seed(seed)
-    loop = cast_agent(LoopAEQSAC(args, obs_dim, act_dim, low, high, device), dtype)
-    ens = cast_agent(aeq_sac.AEQSAC(args, obs_dim, act_dim, low, high, device), dtype)
-    copy_loop_to_ensemble(loop, ens)
+    loop, ens = same_weights(LoopAEQSAC, aeq_sac.AEQSAC, args, obs_dim, act_dim, seed, device, dtype)
     outs = {}
     for name, agent in (("loop", loop), ("ensemble", ens)):
         torch.manual_seed(seed + 1)  # same batches and policy samples
@@ -258,30 +254,23 @@ def compare_sac_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, 
         stats = {**agent.update_critics(data), **agent.update_actor_and_alpha(data)}
         outs[name] = {k: v.item() for k, v in stats.items()}
         outs[name]["log_alpha"] = agent.log_alpha.item()
-    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
-    diffs.update(parameter_diffs(ens, loop, ["actor", "qf", "qf_target"]))
-    check_diffs(outs, diffs, tolerances(dtype, args.learning_rate, utd_ratio + 1),
-                f"LoopAEQSAC and AEQSAC (N={num_q}, {q_target})")
-    return diffs
-
-
-@torch.no_grad()
-def copy_critics(critics, ensemble):
-    """Stacks N LoopCritics into a CriticEnsemble (nn.Linear's [out, in] -> the ensemble's [in, out])."""
-    for k, name in enumerate(("l1", "l2", "l3")):
-        layers = [getattr(c, name) for c in critics]
-        ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
-        ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
+    return checked_diffs(outs, loop, ens, ["actor", "qf", "qf_target"],
+                         tolerances(dtype, args.learning_rate, utd_ratio + 1),
+                         f"LoopAEQSAC and AEQSAC (N={num_q}, {q_target})")
 
 
 @torch.no_grad()
 def copy_loop_to_ensemble(loop, ens):
-    """Gives `ens` (AEQTD3 or AEQSAC) the loop agent's actor(s), critics and critic targets."""
+    """Gives `ens` (AEQTD3 or AEQSAC) the loop agent's actor(s), critics and critic targets, each list of N
+    LoopCritics stacked into a CriticEnsemble (nn.Linear's [out, in] -> the ensemble's [in, out])."""
     ens.actor.load_state_dict(loop.actor.state_dict())
     if hasattr(ens, "actor_target"):
         ens.actor_target.load_state_dict(loop.actor_target.state_dict())
-    copy_critics(loop.critics, ens.qf)
-    copy_critics(loop.critic_targets, ens.qf_target)
+    for critics, ensemble in ((loop.critics, ens.qf), (loop.critic_targets, ens.qf_target)):
+        for k, name in enumerate(("l1", "l2", "l3")):
+            layers = [getattr(c, name) for c in critics]
+            ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
+            ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
 
 
 def filled_test_buffer(batch_size, obs_dim, act_dim, device, seed):
@@ -319,6 +308,17 @@ class CastBuffer:
         return type(batch)(*(t.to(self.dtype) if t.is_floating_point() else t for t in batch))
 
 
+def same_weights(loop_class, ensemble_class, args, obs_dim, act_dim, seed, device, dtype):
+    """A loop baseline and an ensemble agent for `args`, made after torch.manual_seed(seed) and cast to `dtype`,
+    the ensemble given the loop's weights."""
+    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
+    torch.manual_seed(seed)
+    loop = cast_agent(loop_class(args, obs_dim, act_dim, low, high, device), dtype)
+    ens = cast_agent(ensemble_class(args, obs_dim, act_dim, low, high, device), dtype)
+    copy_loop_to_ensemble(loop, ens)
+    return loop, ens
+
+
 def parameter_diffs(ens, loop, names):
     """The largest difference per module between `ens`'s parameters and the loop agent's, stacked."""
     check = copy.deepcopy(ens)
@@ -345,14 +345,18 @@ def tolerances(dtype, learning_rate, updates):
     return ROUNDINGS * eps, updates * learning_rate * ROUNDINGS * eps / ADAM_EPS
 
 
-def check_diffs(outs, diffs, tols, what):
-    """Raises AssertionError where a difference exceeds `tols` = (relative to a statistic's size, absolute for
-    the parameters, whose diffs have no entry in outs)."""
+def checked_diffs(outs, loop, ens, modules, tols, what):
+    """The differences of the two agents' statistics in `outs` ({"loop": ..., "ensemble": ...}) and of their
+    `modules`' parameters. Raises AssertionError where one exceeds `tols` = (relative to a statistic's size,
+    absolute for a parameter)."""
+    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
+    diffs.update(parameter_diffs(ens, loop, modules))
     relative, parameter = tols
     scale = {k: max(1.0, abs(outs["loop"][k])) for k in outs["loop"]}
     bad = {k: d for k, d in diffs.items() if d > (relative * scale[k] if k in scale else parameter)}
     if bad:
         raise AssertionError(f"{what} disagree: {bad}")
+    return diffs
 
 
 def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, device="cpu", batch_size=256,
@@ -361,11 +365,7 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
     batch and RNG state, in `dtype`. Returns the largest absolute differences; raises AssertionError beyond
     `tolerances(dtype, ...)`."""
     args = Args(num_q=num_q, q_target=q_target)
-    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
-    torch.manual_seed(seed)
-    loop = cast_agent(LoopAEQTD3(args, obs_dim, act_dim, low, high, device), dtype)
-    ens = cast_agent(aeq_td3.AEQTD3(args, obs_dim, act_dim, low, high, device), dtype)
-    copy_loop_to_ensemble(loop, ens)
+    loop, ens = same_weights(LoopAEQTD3, aeq_td3.AEQTD3, args, obs_dim, act_dim, seed, device, dtype)
     data = CastBuffer(filled_test_buffer(batch_size, obs_dim, act_dim, device, seed), dtype).sample(batch_size)
     outs = {}
     for name, agent in (("loop", loop), ("ensemble", ens)):
@@ -374,10 +374,8 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
         actor_loss = agent.update_actor(data)
         agent.update_targets()
         outs[name] = {**{k: stats[k].item() for k in STAT_KEYS}, "actor_loss": actor_loss.item()}
-    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
-    diffs.update(parameter_diffs(ens, loop, ["actor", "actor_target", "qf", "qf_target"]))
-    check_diffs(outs, diffs, tolerances(dtype, args.learning_rate, 1), f"LoopAEQTD3 and AEQTD3 (N={num_q}, {q_target})")
-    return diffs
+    return checked_diffs(outs, loop, ens, ["actor", "actor_target", "qf", "qf_target"],
+                         tolerances(dtype, args.learning_rate, 1), f"LoopAEQTD3 and AEQTD3 (N={num_q}, {q_target})")
 
 
 def scripts_at(rev):
