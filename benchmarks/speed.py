@@ -38,15 +38,15 @@ ENV_ID = "HalfCheetah-v5"
 # with other jobs counts only this process's work (with --threads 1, one core's)
 CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
 clock = CLOCK["wall"]
+SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
+STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
+             "aeq/familiarity", "aeq/penalty")
 
 
 def sync(device):
     """Waits for the work queued on a GPU, so that a clock read after it counts that work."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
-STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
-             "aeq/familiarity", "aeq/penalty")
 
 
 class LoopCritic(nn.Module):
@@ -410,12 +410,13 @@ def scripts_at(rev):
 
 class Runner:
     """One variant's env, replay buffer, agent and current observation, persisting across rounds: the setup and
-    the loop both scripts share. TD3Runner and SACRunner say what differs, the action and the learning step.
-    `script` is the module whose Args, make_env, ReplayBuffer and step_env it runs (aeq_td3 or aeq_sac, or an
-    older revision's); `agent_class` its ensemble agent or a loop baseline; `fields` the Args beside num_q."""
+    the loop both scripts share. TD3Runner and SACRunner say what differs: act(obs), the action for a [1, obs_dim]
+    observation, and learn(), the updates after an environment step. `script` is the module whose Args, make_env,
+    ReplayBuffer and step_env it runs (aeq_td3 or aeq_sac, or an older revision's); `agent_class` its ensemble
+    agent or a loop baseline; `fields` the Args beside num_q, seed and buffer_size."""
 
     def __init__(self, script, agent_class, num_q, device, seed, prefill, buffer_size, **fields):
-        self.num_q, self.device = num_q, device
+        self.device = device
         self.args = script.Args(num_q=num_q, seed=seed, buffer_size=buffer_size, **fields)
         torch.manual_seed(seed)
         self.env = script.make_env(ENV_ID, seed)()
