@@ -634,6 +634,14 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = p.parse_args(argv)
+    args.num_q, args.sac_num_q = list(dict.fromkeys(args.num_q)), list(dict.fromkeys(args.sac_num_q))  # once each
+    against_hash = None
+    if args.against is not None:  # timed as its hash: any spelling git takes (HEAD~1, a tag) names a module
+        found = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{args.against}^{{commit}}"],
+                               cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True)
+        if found.returncode != 0:
+            p.error(f"--against {args.against}: not a git revision of this repository")
+        against_hash = found.stdout.strip()[:12]
     global clock
     clock = CLOCK[args.clock]
     device = torch.device(args.device)
@@ -654,7 +662,7 @@ def main(argv=None):
     if args.sac_num_q:
         print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
 
-    old = scripts_at(args.against) if args.against else None
+    old = scripts_at(against_hash) if against_hash else None
     runners = {}  # (agent, N) -> its variants by name, in the order each round runs them
     flops = {}  # (agent, N) -> the matmul FLOPs of one environment step, counted over the ensemble's steps
     for n in args.num_q:
