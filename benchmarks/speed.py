@@ -10,6 +10,7 @@ and the table reports each variant's median and the ratio of medians, which is w
 """
 import argparse
 import copy
+import functools
 import importlib.util
 import json
 import os
@@ -40,6 +41,12 @@ clock = CLOCK["wall"]
 SAMPLE_CAPACITY, SAMPLE_SIZES = 1_000_000, (1_000_000, 100_000, 10_000)
 STAT_KEYS = ("losses/qf_loss", "losses/qf_values", "aeq/ensemble_mean_q", "aeq/uncertainty",
              "aeq/familiarity", "aeq/penalty")
+
+
+def sync(device):
+    """Waits for the work queued on a GPU, so that a clock read after it counts that work."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 class LoopCritic(nn.Module):
@@ -236,11 +243,7 @@ def compare_sac_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, 
     Both run in `dtype`: in float64 the two orders of summation agree to ~1e-14, so the check is tight on any
     CPU; in float32 its tolerance (see `tolerances`) is too loose to say much. Raises AssertionError beyond it."""
     args = aeq_sac.Args(num_q=num_q, q_target=q_target, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
-    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
-    torch.manual_seed(seed)
-    loop = cast_agent(LoopAEQSAC(args, obs_dim, act_dim, low, high, device), dtype)
-    ens = cast_agent(aeq_sac.AEQSAC(args, obs_dim, act_dim, low, high, device), dtype)
-    copy_loop_to_ensemble(loop, ens)
+    loop, ens = same_weights(LoopAEQSAC, aeq_sac.AEQSAC, args, obs_dim, act_dim, seed, device, dtype)
     outs = {}
     for name, agent in (("loop", loop), ("ensemble", ens)):
         torch.manual_seed(seed + 1)  # same batches and policy samples
@@ -251,30 +254,23 @@ def compare_sac_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, 
         stats = {**agent.update_critics(data), **agent.update_actor_and_alpha(data)}
         outs[name] = {k: v.item() for k, v in stats.items()}
         outs[name]["log_alpha"] = agent.log_alpha.item()
-    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
-    diffs.update(parameter_diffs(ens, loop, ["actor", "qf", "qf_target"]))
-    check_diffs(outs, diffs, tolerances(dtype, args.learning_rate, utd_ratio + 1),
-                f"LoopAEQSAC and AEQSAC (N={num_q}, {q_target})")
-    return diffs
-
-
-@torch.no_grad()
-def copy_critics(critics, ensemble):
-    """Stacks N LoopCritics into a CriticEnsemble (nn.Linear's [out, in] -> the ensemble's [in, out])."""
-    for k, name in enumerate(("l1", "l2", "l3")):
-        layers = [getattr(c, name) for c in critics]
-        ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
-        ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
+    return checked_diffs(outs, loop, ens, ["actor", "qf", "qf_target"],
+                         tolerances(dtype, args.learning_rate, utd_ratio + 1),
+                         f"LoopAEQSAC and AEQSAC (N={num_q}, {q_target})")
 
 
 @torch.no_grad()
 def copy_loop_to_ensemble(loop, ens):
-    """Gives `ens` (AEQTD3 or AEQSAC) the loop agent's actor(s), critics and critic targets."""
+    """Gives `ens` (AEQTD3 or AEQSAC) the loop agent's actor(s), critics and critic targets, each list of N
+    LoopCritics stacked into a CriticEnsemble (nn.Linear's [out, in] -> the ensemble's [in, out])."""
     ens.actor.load_state_dict(loop.actor.state_dict())
     if hasattr(ens, "actor_target"):
         ens.actor_target.load_state_dict(loop.actor_target.state_dict())
-    copy_critics(loop.critics, ens.qf)
-    copy_critics(loop.critic_targets, ens.qf_target)
+    for critics, ensemble in ((loop.critics, ens.qf), (loop.critic_targets, ens.qf_target)):
+        for k, name in enumerate(("l1", "l2", "l3")):
+            layers = [getattr(c, name) for c in critics]
+            ensemble.weights[k].copy_(torch.stack([layer.weight.T for layer in layers]))
+            ensemble.biases[k].copy_(torch.stack([layer.bias[None] for layer in layers]))
 
 
 def filled_test_buffer(batch_size, obs_dim, act_dim, device, seed):
@@ -312,6 +308,17 @@ class CastBuffer:
         return type(batch)(*(t.to(self.dtype) if t.is_floating_point() else t for t in batch))
 
 
+def same_weights(loop_class, ensemble_class, args, obs_dim, act_dim, seed, device, dtype):
+    """A loop baseline and an ensemble agent for `args`, made after torch.manual_seed(seed) and cast to `dtype`,
+    the ensemble given the loop's weights."""
+    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
+    torch.manual_seed(seed)
+    loop = cast_agent(loop_class(args, obs_dim, act_dim, low, high, device), dtype)
+    ens = cast_agent(ensemble_class(args, obs_dim, act_dim, low, high, device), dtype)
+    copy_loop_to_ensemble(loop, ens)
+    return loop, ens
+
+
 def parameter_diffs(ens, loop, names):
     """The largest difference per module between `ens`'s parameters and the loop agent's, stacked."""
     check = copy.deepcopy(ens)
@@ -338,14 +345,18 @@ def tolerances(dtype, learning_rate, updates):
     return ROUNDINGS * eps, updates * learning_rate * ROUNDINGS * eps / ADAM_EPS
 
 
-def check_diffs(outs, diffs, tols, what):
-    """Raises AssertionError where a difference exceeds `tols` = (relative to a statistic's size, absolute for
-    the parameters, whose diffs have no entry in outs)."""
+def checked_diffs(outs, loop, ens, modules, tols, what):
+    """The differences of the two agents' statistics in `outs` ({"loop": ..., "ensemble": ...}) and of their
+    `modules`' parameters. Raises AssertionError where one exceeds `tols` = (relative to a statistic's size,
+    absolute for a parameter)."""
+    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
+    diffs.update(parameter_diffs(ens, loop, modules))
     relative, parameter = tols
     scale = {k: max(1.0, abs(outs["loop"][k])) for k in outs["loop"]}
     bad = {k: d for k, d in diffs.items() if d > (relative * scale[k] if k in scale else parameter)}
     if bad:
         raise AssertionError(f"{what} disagree: {bad}")
+    return diffs
 
 
 def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, device="cpu", batch_size=256,
@@ -354,11 +365,7 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
     batch and RNG state, in `dtype`. Returns the largest absolute differences; raises AssertionError beyond
     `tolerances(dtype, ...)`."""
     args = Args(num_q=num_q, q_target=q_target)
-    low, high = -np.ones(act_dim, dtype=np.float32), np.ones(act_dim, dtype=np.float32)
-    torch.manual_seed(seed)
-    loop = cast_agent(LoopAEQTD3(args, obs_dim, act_dim, low, high, device), dtype)
-    ens = cast_agent(aeq_td3.AEQTD3(args, obs_dim, act_dim, low, high, device), dtype)
-    copy_loop_to_ensemble(loop, ens)
+    loop, ens = same_weights(LoopAEQTD3, aeq_td3.AEQTD3, args, obs_dim, act_dim, seed, device, dtype)
     data = CastBuffer(filled_test_buffer(batch_size, obs_dim, act_dim, device, seed), dtype).sample(batch_size)
     outs = {}
     for name, agent in (("loop", loop), ("ensemble", ens)):
@@ -367,10 +374,8 @@ def compare_updates(obs_dim=17, act_dim=6, num_q=5, q_target="aeq", seed=0, devi
         actor_loss = agent.update_actor(data)
         agent.update_targets()
         outs[name] = {**{k: stats[k].item() for k in STAT_KEYS}, "actor_loss": actor_loss.item()}
-    diffs = {k: abs(outs["loop"][k] - outs["ensemble"][k]) for k in outs["loop"]}
-    diffs.update(parameter_diffs(ens, loop, ["actor", "actor_target", "qf", "qf_target"]))
-    check_diffs(outs, diffs, tolerances(dtype, args.learning_rate, 1), f"LoopAEQTD3 and AEQTD3 (N={num_q}, {q_target})")
-    return diffs
+    return checked_diffs(outs, loop, ens, ["actor", "actor_target", "qf", "qf_target"],
+                         tolerances(dtype, args.learning_rate, 1), f"LoopAEQTD3 and AEQTD3 (N={num_q}, {q_target})")
 
 
 def scripts_at(rev):
@@ -404,88 +409,83 @@ def scripts_at(rev):
 
 
 class Runner:
-    """One variant's env, replay buffer, agent and current observation, persisting across rounds. `script` is
-    the module whose AEQTD3, ReplayBuffer and step_env the ensemble variant runs (aeq_td3, or an older one)."""
+    """One variant's env, replay buffer, agent and current observation, persisting across rounds: the setup and
+    the loop both scripts share. TD3Runner and SACRunner say what differs: act(obs), the action for a [1, obs_dim]
+    observation, and learn(), the updates after an environment step. `script` is the module whose Args, make_env,
+    ReplayBuffer and step_env it runs (aeq_td3 or aeq_sac, or an older revision's); `agent_class` its ensemble
+    agent or a loop baseline; `fields` the Args beside num_q, seed and buffer_size."""
 
-    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3,
-                 name=None):
-        self.name = name or impl + (f"+compile({compile_mode})" if compile_mode else "")
-        self.impl, self.num_q = impl, num_q
-        self.args = script.Args(num_q=num_q, q_target=q_target, seed=seed, buffer_size=buffer_size)
+    def __init__(self, script, agent_class, num_q, device, seed, prefill, buffer_size, **fields):
+        self.device = device
+        self.args = script.Args(num_q=num_q, seed=seed, buffer_size=buffer_size, **fields)
         torch.manual_seed(seed)
         self.env = script.make_env(ENV_ID, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
-        cls = script.AEQTD3 if impl == "ensemble" else LoopAEQTD3
         low, high = self.env.action_space.low, self.env.action_space.high
-        self.agent = cls(self.args, obs_dim, act_dim, low, high, device)
-        if compile_mode:
-            self.agent.update_critics = torch.compile(self.agent.update_critics, mode=compile_mode)
-            self.agent.update_actor = torch.compile(self.agent.update_actor, mode=compile_mode)
-            self.agent.update_targets = torch.compile(self.agent.update_targets, mode=compile_mode)
+        self.agent = agent_class(self.args, obs_dim, act_dim, low, high, device)
         self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.step_env, self.device = script.step_env, device
+        self.step_env = script.step_env
         self.obs, _ = self.env.reset(seed=seed)
         for _ in range(prefill):  # uniformly random actions, as before learning_starts
             self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+
+    def run(self, steps):
+        """`steps` learning-phase environment steps of the script's train loop (act, env step, learn), minus
+        logging. Returns environment steps per second."""
+        start = clock()
+        for _ in range(steps):
+            with torch.no_grad():
+                action = self.act(torch.as_tensor(self.obs, dtype=torch.float32, device=self.device)[None])
+            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
+            self.learn()
+        sync(self.device)
+        return steps / (clock() - start)
+
+
+class TD3Runner(Runner):
+    """aeq_td3.train's learning phase: the actor's action plus exploration noise; after each environment step
+    one sample(256) and update_critics, and every policy_frequency-th step update_actor and update_targets.
+    `impl` "ensemble" runs the script's AEQTD3 (with compile_mode, its updates under torch.compile), "loop"
+    LoopAEQTD3."""
+
+    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3):
+        super().__init__(script, script.AEQTD3 if impl == "ensemble" else LoopAEQTD3, num_q, device, seed, prefill,
+                         buffer_size, q_target=q_target)
+        if compile_mode:
+            for update in ("update_critics", "update_actor", "update_targets"):
+                setattr(self.agent, update, torch.compile(getattr(self.agent, update), mode=compile_mode))
         self.step = 0
 
-    def run(self, steps):
-        """`steps` learning-phase steps of aeq_td3.train (act, env step, sample, updates), minus logging.
-        Returns steps per second."""
-        agent, args, device = self.agent, self.args, self.device
-        start = clock()
-        for _ in range(steps):
-            with torch.no_grad():
-                action = agent.actor(torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None])[0]
-                action += torch.randn_like(action) * agent.actor.action_scale * args.exploration_noise
-                action = action.clamp(agent.action_low, agent.action_high).cpu().numpy()
-            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
-            data = self.rb.sample(args.batch_size)
-            agent.update_critics(data)
-            if self.step % args.policy_frequency == 0:
-                agent.update_actor(data)
-                agent.update_targets()
-            self.step += 1
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        return steps / (clock() - start)
+    def act(self, obs):
+        agent = self.agent
+        action = agent.actor(obs)[0]
+        action += torch.randn_like(action) * agent.actor.action_scale * self.args.exploration_noise
+        return action.clamp(agent.action_low, agent.action_high).cpu().numpy()
+
+    def learn(self):
+        data = self.rb.sample(self.args.batch_size)
+        self.agent.update_critics(data)
+        if self.step % self.args.policy_frequency == 0:
+            self.agent.update_actor(data)
+            self.agent.update_targets()
+        self.step += 1
 
 
-class SACRunner:
-    """Runner's counterpart for AEQ-SAC: one variant's env, buffer and agent; a step is one environment step and
-    its G updates."""
+class SACRunner(Runner):
+    """aeq_sac.train's learning phase: an action sampled from the policy; after each environment step its G
+    updates (sac_learning_step). `impl` "ensemble" runs the script's AEQSAC, "loop" LoopAEQSAC."""
 
-    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac, name=None):
-        self.name, self.num_q = name or f"sac-{impl}", num_q
-        self.args = script.Args(num_q=num_q, utd_ratio=utd_ratio, policy_frequency=utd_ratio, seed=seed,
-                                buffer_size=buffer_size)
-        torch.manual_seed(seed)
-        self.env = script.make_env(ENV_ID, seed)()
-        obs_dim = int(np.prod(self.env.observation_space.shape))
-        act_dim = int(np.prod(self.env.action_space.shape))
-        cls = script.AEQSAC if impl == "ensemble" else LoopAEQSAC
-        self.agent = cls(self.args, obs_dim, act_dim, self.env.action_space.low, self.env.action_space.high, device)
-        self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
-        self.step_env, self.device = script.step_env, device
-        self.obs, _ = self.env.reset(seed=seed)
-        for _ in range(prefill):
-            self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac):
+        super().__init__(script, script.AEQSAC if impl == "ensemble" else LoopAEQSAC, num_q, device, seed, prefill,
+                         buffer_size, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
 
-    def run(self, steps):
-        """`steps` learning-phase environment steps of aeq_sac.train (act, env step, G updates), minus logging.
-        Returns environment steps per second."""
-        agent, args, device = self.agent, self.args, self.device
-        start = clock()
-        for _ in range(steps):
-            with torch.no_grad():
-                obs = torch.as_tensor(self.obs, dtype=torch.float32, device=device)[None]
-                action = agent.actor.get_action(obs)[0][0].cpu().numpy()
-            self.obs, _ = self.step_env(self.env, self.obs, action, self.rb)
-            sac_learning_step(agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        return steps / (clock() - start)
+    def act(self, obs):
+        return self.agent.actor.get_action(obs)[0][0].cpu().numpy()
+
+    def learn(self):
+        args = self.args
+        sac_learning_step(self.agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
 
 
 def matmul_flops(fn):
@@ -505,14 +505,14 @@ class BmmPeak:
         self.out = torch.empty(num_q, batch, hidden, device=device)
         self.flops = 2 * num_q * batch * hidden * hidden
         self.calls = max(1, round(gflop_per_call * 1e9 / self.flops))  # about 0.1 s per round at 100 GFLOP/s
-        self.sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+        self.device = torch.device(device)
 
     def __call__(self):
-        self.sync()
+        sync(self.device)
         start = clock()
         for _ in range(self.calls):
             torch.bmm(self.a, self.w, out=self.out)
-        self.sync()
+        sync(self.device)
         return self.calls * self.flops / (clock() - start) / 1e9
 
 
@@ -546,18 +546,18 @@ def td3_target(num_q):
 
 
 def interleaved(funcs, rounds, warmup, progress=False):
-    """Calls each of `funcs` once per round, reversing the order every other round; returns their results
-    (after `warmup` uncounted rounds) as lists."""
-    results = [[] for _ in funcs]
-    order = list(range(len(funcs)))
+    """Calls each of `funcs` (a dict) once per round, in its order and reversed every other round; returns each
+    one's results after `warmup` uncounted rounds, a list under the same key."""
+    results = {key: [] for key in funcs}
+    order = list(funcs)
     for r in range(warmup + rounds):
-        for i in order if r % 2 == 0 else order[::-1]:
-            value = funcs[i]()
+        for key in order if r % 2 == 0 else order[::-1]:
+            value = funcs[key]()
             if r >= warmup:
-                results[i].append(value)
+                results[key].append(value)
         if progress:
             print(f"  round {r + 1}/{warmup + rounds}{' (warm-up)' if r < warmup else ''}: "
-                  + ", ".join(f"{v[-1]:.1f}" if v else "-" for v in results), file=sys.stderr, flush=True)
+                  + ", ".join(f"{v[-1]:.1f}" if v else "-" for v in results.values()), file=sys.stderr, flush=True)
     return results
 
 
@@ -579,27 +579,25 @@ def filled_buffer(capacity, size, obs_dim, act_dim, device, seed):
     return rb
 
 
-def time_calls(fn, calls, sync):
+def time_calls(fn, calls, device):
     start = clock()
     for _ in range(calls):
         fn()
-    sync()
+    sync(device)
     return (clock() - start) / calls * 1e6  # microseconds per call, by the --clock chosen
 
 
 def bench_sample(args, device):
     """Median microseconds per call of rb.sample(256) (and optionally the O(size) variant) on capacity-1e6
     buffers (HalfCheetah's shapes) holding SAMPLE_SIZES transitions, all timed in interleaved rounds."""
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    buffers = [filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)]
-    methods = [("ReplayBuffer.sample(256)", ReplayBuffer.sample)]
+    buffers = {n: filled_buffer(SAMPLE_CAPACITY, n, 17, 6, device, i) for i, n in enumerate(SAMPLE_SIZES)}
+    methods = {"ReplayBuffer.sample(256)": ReplayBuffer.sample}
     if args.sample_full_max:
-        methods.append(("sample with max over all stored counts, O(size)", sample_full_max))
-    funcs = [lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, sync)
-             for _, fn in methods for rb in buffers]
-    res = [statistics.median(r) for r in interleaved(funcs, args.sample_rounds, warmup=1)]
-    k = len(buffers)
-    return [{"method": name, "us": dict(zip(SAMPLE_SIZES, res[i * k:(i + 1) * k]))} for i, (name, _) in enumerate(methods)]
+        methods["sample with max over all stored counts, O(size)"] = sample_full_max
+    funcs = {(name, n): lambda fn=fn, rb=rb: time_calls(lambda: fn(rb, 256), args.sample_calls, device)
+             for name, fn in methods.items() for n, rb in buffers.items()}
+    us = interleaved(funcs, args.sample_rounds, warmup=1)
+    return [{"method": name, "us": {n: statistics.median(us[name, n]) for n in buffers}} for name in methods]
 
 
 def machine():
@@ -636,6 +634,14 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = p.parse_args(argv)
+    args.num_q, args.sac_num_q = list(dict.fromkeys(args.num_q)), list(dict.fromkeys(args.sac_num_q))  # once each
+    against_hash = None
+    if args.against is not None:  # timed as its hash: any spelling git takes (HEAD~1, a tag) names a module
+        found = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{args.against}^{{commit}}"],
+                               cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True)
+        if found.returncode != 0:
+            p.error(f"--against {args.against}: not a git revision of this repository")
+        against_hash = found.stdout.strip()[:12]
     global clock
     clock = CLOCK[args.clock]
     device = torch.device(args.device)
@@ -656,55 +662,62 @@ def main(argv=None):
     if args.sac_num_q:
         print(f"check: LoopAEQSAC and AEQSAC agree (statistics, weights after 3 updates) for N in {args.sac_num_q}")
 
-    old = scripts_at(args.against) if args.against else None
-    impls = ["ensemble", "loop"] + (["compile"] if args.compile else []) + (["old"] if old else [])
-    runners, flops, peak_n = [], [], []
+    old = scripts_at(against_hash) if against_hash else None
+    runners = {}  # (agent, N) -> its variants by name, in the order each round runs them
+    flops = {}  # (agent, N) -> the matmul FLOPs of one environment step, counted over the ensemble's steps
     for n in args.num_q:
-        for impl in impls:
-            compile_mode = args.compile if impl == "compile" else None
-            if impl == "old":
-                runners.append(Runner("ensemble", n, td3_target(n), device, args.seed, args.prefill, args.buffer_size,
-                                      script=old["aeq_td3"], name=f"ensemble@{args.against}"))
-                continue
-            runners.append(Runner("ensemble" if compile_mode else impl, n, td3_target(n), device, args.seed,
-                                  args.prefill, args.buffer_size, compile_mode))
-        # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
-        flops.append(matmul_flops(lambda r=runners[-len(impls)]: r.run(2)) / 2)
-        peak_n.append(n)
-    sac_runners, sac_impls = [], 3 if old else 2
-    for n in args.sac_num_q:
-        sac_runners += [SACRunner(impl, n, args.sac_utd, device, args.seed, args.prefill, args.buffer_size)
-                        for impl in ("ensemble", "loop")]
+        make = functools.partial(TD3Runner, num_q=n, q_target=td3_target(n), device=device, seed=args.seed,
+                                 prefill=args.prefill, buffer_size=args.buffer_size)
+        variants = runners["td3", n] = {"ensemble": make("ensemble"), "loop": make("loop")}
+        if args.compile:
+            variants["compiled"] = make("ensemble", compile_mode=args.compile)
         if old:
-            sac_runners.append(SACRunner("ensemble", n, args.sac_utd, device, args.seed, args.prefill,
-                                         args.buffer_size, script=old["aeq_sac"], name=f"sac-ensemble@{args.against}"))
-        flops.append(matmul_flops(lambda r=sac_runners[-sac_impls]: r.run(1)))
-        peak_n.append(n)
-    peaks = {n: BmmPeak(n, device) for n in peak_n}
-    funcs = ([lambda r=r: r.run(args.steps) for r in runners] + [lambda r=r: r.run(args.sac_steps) for r in sac_runners]
-             + list(peaks.values()))
-    names = ([f"{r.name} N={r.num_q}" for r in runners + sac_runners] + [f"bmm GFLOP/s N={n}" for n in peaks])
+            variants["old"] = make("ensemble", script=old["aeq_td3"])
+        # per step, averaged over the policy_frequency = 2 steps of which one updates the actor and targets
+        flops["td3", n] = matmul_flops(lambda: variants["ensemble"].run(2)) / 2
+    for n in args.sac_num_q:
+        make = functools.partial(SACRunner, num_q=n, utd_ratio=args.sac_utd, device=device, seed=args.seed,
+                                 prefill=args.prefill, buffer_size=args.buffer_size)
+        variants = runners["sac", n] = {"ensemble": make("ensemble"), "loop": make("loop")}
+        if old:
+            variants["old"] = make("ensemble", script=old["aeq_sac"])
+        flops["sac", n] = matmul_flops(lambda: variants["ensemble"].run(1))
+    steps = {"td3": args.steps, "sac": args.sac_steps}
+    funcs = {(agent, n, variant): functools.partial(runner.run, steps[agent])
+             for (agent, n), variants in runners.items() for variant, runner in variants.items()}
+    funcs.update({("bmm", n, "peak"): BmmPeak(n, device) for n in [*args.num_q, *args.sac_num_q]})
+    shown = {"compiled": f"ensemble+compile({args.compile})", "old": f"ensemble@{args.against}",
+             "peak": "bmm GFLOP/s"}
+    names = [("sac-" if agent == "sac" else "") + shown.get(variant, variant) + f" N={n}"
+             for agent, n, variant in funcs]
     t0 = time.perf_counter()
     print("steps/s per round, in the order " + ", ".join(names), file=sys.stderr)
     measured = interleaved(funcs, args.rounds, warmup=1, progress=True)
-    sps, sac_sps = measured[:len(runners)], measured[len(runners):len(runners) + len(sac_runners)]
-    peak_all = dict(zip(peaks, measured[len(runners) + len(sac_runners):]))
     elapsed = time.perf_counter() - t0
 
-    def config_row(j, n, block):
-        med = [statistics.median(b) for b in block]
-        peak = statistics.median(peak_all[n])
-        return {"num_q": n, "ensemble_sps": med[0], "loop_sps": med[1], "ratio": med[0] / med[1],
-                "ensemble_all": block[0], "loop_all": block[1],
-                "matmul_gflop_per_step": flops[j] / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all[n],
-                "limit_sps": peak * 1e9 / flops[j],
-                "ensemble_roofline": roofline(block[0], flops[j], peak_all[n]),
-                "loop_roofline": roofline(block[1], flops[j], peak_all[n])}
+    def config_row(agent, n, **fields):
+        """A table row's numbers, built from the variants' per-round steps/s by name."""
+        sps = {variant: measured[agent, n, variant] for variant in runners[agent, n]}
+        med = {variant: statistics.median(rounds) for variant, rounds in sps.items()}
+        peak_all, step_flops = measured["bmm", n, "peak"], flops[agent, n]
+        peak = statistics.median(peak_all)
+        row = {"num_q": n, "ensemble_sps": med["ensemble"], "loop_sps": med["loop"],
+               "ratio": med["ensemble"] / med["loop"], "ensemble_all": sps["ensemble"], "loop_all": sps["loop"],
+               "matmul_gflop_per_step": step_flops / 1e9, "bmm_peak_gflops": peak, "bmm_peak_all": peak_all,
+               "limit_sps": peak * 1e9 / step_flops,
+               "ensemble_roofline": roofline(sps["ensemble"], step_flops, peak_all),
+               "loop_roofline": roofline(sps["loop"], step_flops, peak_all), **fields}
+        if "compiled" in sps:
+            row.update(compiled_sps=med["compiled"], compiled_ratio=med["compiled"] / med["ensemble"],
+                       compiled_all=sps["compiled"])
+        if "old" in sps:
+            row.update(old_sps=med["old"], old_ratio=med["ensemble"] / med["old"], old_all=sps["old"])
+        return row
 
     results = {"machine": machine(), "device": str(device), "steps": args.steps, "rounds": args.rounds,
                "checks": checks, "sps": [], "sac": [], "sample": []}
     print(f"\nmachine: {machine()}, {elapsed:.0f} s of interleaved rounds")
-    if runners:
+    if args.num_q:
         print(f"\nAEQ-TD3: learning-phase steps/s on {ENV_ID} (act + env step + sample(256) + critic update, actor and "
               f"target update every 2nd step; N = 2 with TD3's min target, else aeq), median of {args.rounds} "
               f"interleaved rounds of {args.steps} steps after {args.prefill} random prefill steps:\n")
@@ -713,35 +726,27 @@ def main(argv=None):
                 + (f" ensemble@{args.against} SPS | ensemble / ensemble@{args.against} |" if old else ""))
         print(head)
         print("|" + "---|" * (head.count("|") - 1))
-    for j, n in enumerate(args.num_q):
-        block = sps[j * len(impls):(j + 1) * len(impls)]
-        row = {**config_row(j, n, block), "q_target": td3_target(n)}
+    for n in args.num_q:
+        row = config_row("td3", n, q_target=td3_target(n))
         line = f"| {n} | {row['ensemble_sps']:.0f} | {row['loop_sps']:.0f} | {row['ratio']:.2f}x |"
         if args.compile:
-            compiled = statistics.median(block[2])
-            row.update(compiled_sps=compiled, compiled_ratio=compiled / row["ensemble_sps"], compiled_all=block[2])
-            line += f" {compiled:.0f} | {row['compiled_ratio']:.2f}x |"
+            line += f" {row['compiled_sps']:.0f} | {row['compiled_ratio']:.2f}x |"
         if old:
-            before = statistics.median(block[-1])
-            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
-            line += f" {before:.0f} | {row['old_ratio']:.2f}x |"
+            line += f" {row['old_sps']:.0f} | {row['old_ratio']:.2f}x |"
         print(line)
         results["sps"].append(row)
-    if sac_runners:
+    if args.sac_num_q:
         print(f"\nAEQ-SAC: learning-phase environment steps/s on {ENV_ID} (act + env step + G = {args.sac_utd} x "
               f"(sample(256) + critic update + target update), policy and alpha at the last), median of {args.rounds} "
               f"interleaved rounds of {args.sac_steps} environment steps:\n")
         print("| N | G | ensemble env steps/s | loop env steps/s | ensemble / loop |"
               + (f" ensemble@{args.against} | ensemble / ensemble@{args.against} |" if old else ""))
         print("|---|---|---|---|---|" + ("---|---|" if old else ""))
-    for k, n in enumerate(args.sac_num_q):
-        block = sac_sps[sac_impls * k:sac_impls * (k + 1)]
-        row = {**config_row(len(args.num_q) + k, n, block), "utd_ratio": args.sac_utd}
+    for n in args.sac_num_q:
+        row = config_row("sac", n, utd_ratio=args.sac_utd)
         line = f"| {n} | {args.sac_utd} | {row['ensemble_sps']:.2f} | {row['loop_sps']:.2f} | {row['ratio']:.2f}x |"
         if old:
-            before = statistics.median(block[-1])
-            row.update(old_sps=before, old_ratio=row["ensemble_sps"] / before, old_all=block[-1])
-            line += f" {before:.2f} | {row['old_ratio']:.2f}x |"
+            line += f" {row['old_sps']:.2f} | {row['old_ratio']:.2f}x |"
         print(line)
         results["sac"].append(row)
     print_roofline([(f"TD3 N={row['num_q']}", row) for row in results["sps"]]
