@@ -9,7 +9,7 @@ report): one line per bug, PASS or FAIL with the reason. Run by hand, not by pyt
 Exit 0 only if every bug passes on every checkout named. The suite's own tests of these bugs (test_sweep.py's
 "issue 19's bugs", test_report.py) use internals 2fb704e lacks; this tool uses only the command lines and the
 files on disk, so it runs on both (it reads `sweep.py --help` for the Slurm flags, which were renamed). About
-3 minutes a checkout on 2 cores: two tiny real runs (TD3, 2 critics, Hopper-v5, 200 steps).
+1 to 1.5 minutes a checkout on 2 cores: two tiny real runs (TD3, 2 critics, Hopper-v5, 200 steps).
 """
 import json
 import os
@@ -30,13 +30,29 @@ GRID = ["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "TD3",
 TINY = ["--total-timesteps", "200", "--learning-starts", "100", "--eval-frequency", "100", "--eval-episodes", "1",
         "--buffer-size", "1000", "--batch-size", "32", "--no-cuda"]
 DEADLINE_S = 300  # for any one command; a tiny run takes 30 s on 2 busy cores
-# sbatch keeps each job script it gets; sacct answers from a file, after a delay when asked
+# sbatch keeps each job script it gets as jobN.sh, N claimed atomically (two sweeps submit within a millisecond: a
+# count of the files would give both N = 0, and one script would overwrite the other), and lists the array's tasks
+# as PENDING, as Slurm does; sacct answers from that list, after a delay when asked
 FAKE = {
-    "sbatch": 'n=$(ls "$FAKE_SLURM" | grep -c "^job")\ncp "$1" "$FAKE_SLURM/job$n.sh"\n'
-              'echo "Submitted batch job $((1234 + n))"\n',
-    "sacct": '[ -e "$FAKE_SLURM/sacct_delay" ] && sleep "$(cat "$FAKE_SLURM/sacct_delay")"\n'
+    "sbatch": f"""#!{sys.executable}
+import os, re, shutil, sys
+record = os.environ["FAKE_SLURM"]
+n = 0
+while True:
+    try:
+        os.close(os.open(os.path.join(record, f"job{{n}}.sh"), os.O_CREAT | os.O_EXCL))
+        break
+    except FileExistsError:
+        n += 1
+shutil.copy(sys.argv[1], os.path.join(record, f"job{{n}}.sh"))
+last = re.search(r"^#SBATCH --array=0-(\\d+)", open(sys.argv[1]).read(), re.M)
+with open(os.path.join(record, "states"), "a") as states:
+    states.writelines(f"{{1234 + n}}_{{k}}|PENDING|\\n" for k in range(int(last[1]) + 1 if last else 1))
+print(f"Submitted batch job {{1234 + n}}")
+""",
+    "sacct": '#!/bin/bash\n[ -e "$FAKE_SLURM/sacct_delay" ] && sleep "$(cat "$FAKE_SLURM/sacct_delay")"\n'
              'echo "JobID|State|NodeList"\ncat "$FAKE_SLURM/states" 2>/dev/null\nexit 0\n',
-    "scontrol": "exit 0\n", "srun": "exit 0\n", "squeue": "exit 0\n",
+    **{name: "#!/bin/bash\nexit 0\n" for name in ("scontrol", "srun", "squeue")},
 }
 
 
@@ -100,7 +116,7 @@ class Checkout:
         bin_dir.mkdir()
         record.mkdir()
         for name, text in FAKE.items():
-            (bin_dir / name).write_text("#!/bin/bash\n" + text)
+            (bin_dir / name).write_text(text)
             (bin_dir / name).chmod(0o755)
         env = child_env(FAKE_SLURM=str(record))
         env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
@@ -111,14 +127,14 @@ def refused_in_one_line(co, extra, dry_run=True):
     """'' when the sweep of one run with these extra flags stops with one line on stderr and launches nothing."""
     cwd = co.folder()
     code, out, err = co.sweep_run([*GRID, "--seeds", "1", *["--dry-run"] * dry_run, "--", *extra], cwd)
-    what = " ".join(extra) + ("" if dry_run else " (for real)")
+    wrong = []
     if code in (0, None):
-        return f"{what}: exit {code}, stdout {short(out, 90)!r}"
+        wrong.append(f"exit {code}" + (f", stdout {lines(out)[0]!r}..." if lines(out) else ""))
     if len(lines(err)) != 1:
-        return f"{what}: exit {code} with {len(lines(err))} lines on stderr: {short(err, 90)!r}"
+        wrong.append(f"{len(lines(err))} lines on stderr" + (f" {short(err, 60)!r}" if lines(err) else ""))
     if (cwd / "runs" / "sweep" / f"{NAME}.log").exists():
-        return f"{what}: exit {code}, but the run was launched first (runs/sweep/{NAME}.log)"
-    return ""
+        wrong.append(f"the run was launched (runs/sweep/{NAME}.log)")
+    return f"-- {' '.join(extra)}{'' if dry_run else ' (for real)'}: {', '.join(wrong)}" if wrong else ""
 
 
 def bug_1(co):
@@ -283,7 +299,8 @@ def check_revision(rev):
         tree = Path(tmp) / "tree"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), rev], check=True)
         try:
-            return check(tree, f"{rev} ({sha.stdout.strip()})")
+            sha = sha.stdout.strip()
+            return check(tree, rev if sha.startswith(rev) else f"{rev} ({sha})")
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
 
