@@ -66,11 +66,23 @@ def default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # a background shell job ignores SIGINT; a terminal's does not
 
 
+STARTED = []  # every process group started, killed if still there when a checkout's scenarios end
+
+
 def start(argv, cwd, env=None):
     """Its own process group, as a terminal's foreground job, so that a Ctrl-C or a kill reaches its children."""
-    return subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd, env=env or child_env(), text=True,
+    proc = subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd, env=env or child_env(), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                             preexec_fn=default_sigint)
+    STARTED.append(proc)
+    return proc
+
+
+def kill_group(proc):
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
 
 
 def finish(proc, timeout=DEADLINE_S):
@@ -79,7 +91,7 @@ def finish(proc, timeout=DEADLINE_S):
         out, err = proc.communicate(timeout=timeout)
         return proc.returncode, out, err
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
+        kill_group(proc)
         out, err = proc.communicate()
         return None, out, err
 
@@ -94,6 +106,8 @@ def short(text, width=150):
 
 
 class Checkout:
+    """A checkout's two command lines, the Slurm partition flag its sweep takes, and a scratch folder."""
+
     def __init__(self, path, scratch):
         self.path, self.scratch = path, scratch
         self.sweep, self.report = path / "scripts" / "sweep.py", path / "scripts" / "report.py"
@@ -279,13 +293,20 @@ def check(path, label):
     print(f"== {label} ({path})", flush=True)
     passed = 0
     with tempfile.TemporaryDirectory(prefix="bug_scenarios-") as scratch:
-        co = Checkout(path, Path(scratch))
-        for number, (scenario, description) in enumerate(BUGS, 1):
-            problems = [p for p in scenario(co) if p]
-            passed += not problems
-            print(f"bug {number} ({description}): {'FAIL' if problems else 'PASS'}", flush=True)
-            if problems:
-                print(f"    {'; '.join(problems)}", flush=True)
+        try:
+            co = Checkout(path, Path(scratch))
+            for number, (scenario, description) in enumerate(BUGS, 1):
+                problems = [p for p in scenario(co) if p]
+                passed += not problems
+                print(f"bug {number} ({description}): {'FAIL' if problems else 'PASS'}", flush=True)
+                if problems:
+                    print(f"    {'; '.join(problems)}", flush=True)
+        finally:  # a Ctrl-C of this tool does not reach the process groups it started
+            for proc in STARTED:
+                if proc.poll() is None:
+                    kill_group(proc)
+                    proc.wait()
+            STARTED.clear()
     print(f"== {label}: {passed} of {len(BUGS)} pass, {time.monotonic() - start_time:.0f} s", flush=True)
     return passed == len(BUGS)
 
@@ -306,8 +327,12 @@ def check_revision(rev):
 
 
 def main():
-    results = [check(Path(a).resolve(), a) if Path(a).is_dir() else check_revision(a)
-               for a in sys.argv[1:] or [str(ROOT)]]
+    try:
+        results = [check(Path(a).resolve(), a) if Path(a).is_dir() else check_revision(a)
+                   for a in sys.argv[1:] or [str(ROOT)]]
+    except KeyboardInterrupt:
+        print("interrupted: its processes, scratch folders and worktrees are gone", file=sys.stderr)
+        sys.exit(130)
     sys.exit(0 if all(results) else 1)
 
 
