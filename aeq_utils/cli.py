@@ -16,7 +16,7 @@ import gymnasium as gym
 import tyro
 
 from aeq_utils.checkpoint import NO_SPACE, Sigterm
-from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED, DiskFull, Preempted,
+from aeq_utils.errors import (EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_ERROR, EXIT_INTERRUPTED, DiskFull, Preempted,
                               TrainingDiverged, UsageError)
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
 from aeq_utils.run_flags import FREE_ON_RESUME, contradictions
@@ -184,7 +184,9 @@ def exit_codes():
     try:
         with mujoco_warnings_held():
             yield
-    except UsageError as e:
+    except UsageError as e:  # exit 1; a flag tyro cannot parse, 2
+        if e.exit_code == EXIT_ERROR:
+            sys.exit(f"error: {e}")
         print(f"error: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
     except TrainingDiverged as e:

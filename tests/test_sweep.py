@@ -674,8 +674,11 @@ def test_a_run_another_sweep_is_running_is_left_alone_and_its_status_shows(tmp_p
 # ---------------------------------------------------------------------------------------------------------------
 # Slurm, without a cluster
 
+# each call claims the next jobN.sh atomically (noclobber: O_EXCL), so that two sweeps submitting in the same
+# millisecond get two files and two job ids, as from Slurm
 FAKE_SBATCH = """#!/bin/bash
-n=$(ls "$FAKE_SLURM" | grep -c '^job')
+n=0
+while ! (set -o noclobber; : > "$FAKE_SLURM/job$n.sh") 2>/dev/null; do n=$((n + 1)); done
 cp "$1" "$FAKE_SLURM/job$n.sh"
 echo "Submitted batch job $((1234 + n))"
 """
