@@ -63,7 +63,6 @@ class _BiasMeter:
         self.measurements, self.last = state["measurements"], (state["last_step"], state["last_stats"])
 
     def close(self):
-        self.log.close()
         for env in self.envs:
             env.close()
 

@@ -29,9 +29,6 @@ class FamiliarityTracker:
         self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else 0.0]
                         for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
 
-    def close(self):
-        self.log.close()
-
 
 class Instruments:
     """The bias meter (of the script's setting, `meter_class`) and the familiarity tracker the flags ask for."""
@@ -58,6 +55,5 @@ class Instruments:
         return {} if self.meter is None else self.meter.scalars_at(step)
 
     def close(self):
-        for instrument in (self.meter, self.tracker):
-            if instrument is not None:
-                instrument.close()
+        if self.meter is not None:  # its simulators (the CSVs hold no open file)
+            self.meter.close()

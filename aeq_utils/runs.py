@@ -76,21 +76,17 @@ def recorded_versions(run_dir, resumed_at=None):
 
 
 class CsvLog:
-    """Rows appended to a CSV file, each flushed at once; the header is written when the file is empty."""
+    """Rows appended to a CSV file, the header first when the file is empty. The file is opened for each write (a
+    measurement's few rows), so that no handle outlives the run however it ends (a refused resume, an error)."""
 
     def __init__(self, path, columns):
-        self.file = open(path, "a", newline="")
-        self.writer = csv.writer(self.file)
-        if self.file.tell() == 0:
-            self.writer.writerow(columns)
-            self.file.flush()
+        self.path = path
+        if not os.path.exists(path) or os.path.getsize(path) == 0:
+            self.write([columns])
 
     def write(self, rows):
-        self.writer.writerows(rows)
-        self.file.flush()
-
-    def close(self):
-        self.file.close()
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerows(rows)
 
 
 def log_familiarity_distribution(writer, familiarity, global_step):

@@ -11,6 +11,7 @@ Refusals, the resume's safeguards and the pieces (EpisodeRecorder, the buffer's 
 checked in process.
 """
 import csv
+import gc
 import json
 import select
 import shutil
@@ -18,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -344,10 +346,15 @@ def test_resume_refusals_fail_cleanly_and_touch_nothing(runs, algo, base_args, t
         _copy_run(runs, "reference", tmp_path, edit)
     before = {p.name: p.read_bytes() for p in run_dir.glob("*")}
     flags = with_flags(base_args, ["--run-name", "reference"] + extra) + ["--resume", "runs/reference"]
-    exit_ = _main(algo, flags, tmp_path, monkeypatch)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        exit_ = _main(algo, flags, tmp_path, monkeypatch)
+        gc.collect()
     assert isinstance(exit_.code, str) and exit_.code.startswith("error: ") and needle in exit_.code, exit_.code
     assert "\n" not in exit_.code
     assert {p.name: p.read_bytes() for p in run_dir.glob("*")} == before
+    # the run's files are closed too (a refusal after the instruments opened their CSVs left them to the GC)
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]
 
 
 @pytest.mark.parametrize("extra,flag", [(["--checkpoint-frequency", "-1"], "--checkpoint-frequency"),

@@ -316,7 +316,6 @@ def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_f
         rb.sample(batch)
         tracker.record(t + 1, rb)
         c_max[t + 1] = int(rb.max_count)
-    tracker.close()
     header, rows = read_csv(path)
     assert header == list(instruments.FAMILIARITY_COLUMNS)
     last = {}
