@@ -95,7 +95,7 @@ def run_case(script, flags, resumed):
     argv = [*BASE, *SCRIPT_ARGS[script], *flags, "--seed", "3", "--run-name", "run"]
     threads, cwd = torch.get_num_threads(), os.getcwd()
     torch.set_num_threads(1)  # the same kernels on every machine of one CPU capability
-    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(open(os.devnull, "w")):
+    with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
         try:
             os.chdir(tmp)
             if resumed:
