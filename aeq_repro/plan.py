@@ -142,7 +142,8 @@ def folder_state(run_dir, planned):
         return State.MISMATCHED, "; ".join(differ)
     if has_final and total == run_total:
         final = read_final(run_dir)
-        return State.DONE, f"final score {final.get('final_score', float('nan')):.1f} at step {final.get('global_step')}"
+        score = final.get("final_score", float("nan"))
+        return State.DONE, f"final score {score:.1f} at step {final.get('global_step')}"
     changes = [f"{flag(k)} {show(getattr(planned, k))} (was {show(getattr(saved, k))})"
                for k in FREE_ON_RESUME[1:] if getattr(saved, k) != getattr(planned, k)]
     also = f", with {', '.join(changes)}" if changes else ""

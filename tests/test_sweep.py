@@ -199,7 +199,8 @@ def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible
     args = SimpleNamespace(executor="local", jobs=1)
     ledger.LOGS.mkdir(parents=True)
     show = [sys.executable, "-c", "import os; print('seen:', os.environ.get('CUDA_VISIBLE_DEVICES'))"]
-    job = jobs.RunJob(grid_module.Run("x", "TD3", 1), show, tmp_path, ledger.LOGS / "x.log", jobs.job_env(args), plan.script_module("aeq_td3.py").Args())
+    job = jobs.RunJob(grid_module.Run("x", "TD3", 1), show, tmp_path, ledger.LOGS / "x.log", jobs.job_env(args),
+                      plan.script_module("aeq_td3.py").Args())
     with pytest.raises(Exception, match="crashed, exit 0"):  # the command is no training script: no final.json
         jobs.make_executor(args).submit(job).result()
     assert f"seen: {visible}" in (ledger.LOGS / "x.log").read_text()
@@ -936,7 +937,8 @@ def test_a_stop_before_the_script_started_is_not_missed(tmp_path, monkeypatch):
     ledger.LOGS.mkdir(parents=True)
     started = tmp_path / "started"
     command = [sys.executable, "-c", f"open({str(started)!r}, 'w')"]
-    job = jobs.RunJob(grid_module.Run("Hopper-v5", "TD3", 1), command, tmp_path, ledger.LOGS / f"{NAME}.log", {}, plan.script_module("aeq_td3.py").Args())
+    job = jobs.RunJob(grid_module.Run("Hopper-v5", "TD3", 1), command, tmp_path, ledger.LOGS / f"{NAME}.log", {},
+                      plan.script_module("aeq_td3.py").Args())
     jobs.stop_local([NAME])  # before the job's pid file exists
     assert job()["status"] == "stopped"
     assert not started.exists() and not (ledger.RUNS / NAME).exists()
