@@ -48,6 +48,10 @@ class Locks:
             except BlockingIOError:
                 f.close()
                 elsewhere.add(name)
+            except OSError as e:  # Lustre mounted without -o flock, say: nothing would keep two sweeps apart
+                f.close()
+                raise UsageError(f"cannot lock {path} ({e.strerror}): sweep from a folder whose filesystem has "
+                                 "file locks (flock; Lustre: mounted with -o flock)") from None
         if dry_run:
             self.release()
         return elsewhere

@@ -6,6 +6,7 @@ running runs show; a failed run stops no other, Ctrl-C leaves checkpoints, and t
 array it should, requeues a preempted run that then resumes, and refuses to go on when sacct fails (with fake
 sbatch / sacct / scontrol / srun on PATH). Every wait has a deadline."""
 import dataclasses
+import errno
 import json
 import os
 import pickle
@@ -892,6 +893,19 @@ def test_a_run_another_sweep_has_planned_is_left_alone(tmp_path, monkeypatch, ca
         first.release()
     assert code == 0 and f"left alone: {NAME} (running: planned or run by another sweep" in out, out + err
     assert not (ledger.LOGS / f"{NAME}.log").exists() and not (ledger.RUNS / NAME).exists()
+
+
+def test_a_filesystem_without_file_locks_stops_the_sweep_in_one_line(tmp_path, monkeypatch, capsys):
+    """Lustre without -o flock refuses flock (ENOSYS); a sweep there could not keep a second one off its runs."""
+    monkeypatch.chdir(tmp_path)
+
+    def no_locks(f, operation):
+        raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
+
+    monkeypatch.setattr(live.fcntl, "flock", no_locks)
+    code, out, err = sweep_main([*TD3_ARGS, "--", *TINY_EXTRA[2:]], capsys)
+    assert code == 1 and err.startswith(f"error: cannot lock runs/sweep/{NAME}.lock (Function not implemented)")
+    assert len(err.strip().splitlines()) == 1 and out == "" and not (ledger.RUNS / NAME).exists()
 
 
 def test_two_sweeps_planning_at_once_submit_each_run_once(tmp_path, fake_slurm):
