@@ -30,6 +30,7 @@ from aeq_utils.mujoco_warnings import mujoco_warnings_into
 
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
+EVALUATION_COLUMNS = ["global_step", "return_mean", "return_std", "length_mean"]  # evaluations.csv
 STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
 NUMERIC_LIBRARIES = ("torch", "gymnasium", "mujoco", "numpy")  # what computes a run's numbers (pinned)
 
@@ -98,14 +99,13 @@ def log_familiarity_distribution(writer, familiarity, global_step):
 
 
 def open_evaluations(run_dir, rows):
-    """evaluations.csv holding the header and `rows`, open for appending (a resume drops the rows after its
-    checkpoint)."""
+    """evaluations.csv holding the header and `rows` (a resume drops the rows after its checkpoint), as a CsvLog
+    for the rows to come."""
     path, text = f"{run_dir}/evaluations.csv", io.StringIO()
-    csv.writer(text).writerows([["global_step", "return_mean", "return_std", "length_mean"], *rows])
+    csv.writer(text).writerows([EVALUATION_COLUMNS, *rows])
     data = text.getvalue().encode()
     write_atomically(path, lambda f: f.write(data), len(data))
-    eval_file = open(path, "a", newline="")
-    return eval_file, csv.writer(eval_file)
+    return CsvLog(path, EVALUATION_COLUMNS)
 
 
 def resume_tensorboard(run_dir, step, scalars):
@@ -209,7 +209,7 @@ class Run:
         versions = recorded_versions(self.dir, self.start_step if self.ckpt is not None else None)
         write_json(f"{self.dir}/args.json", {"script": self.script, "args": asdict(replace(args, resume=None)),
                                              "versions": versions})
-        self.eval_file, self.eval_csv = open_evaluations(self.dir, self.eval_rows)
+        self.evaluations = open_evaluations(self.dir, self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,
                              total=args.total_timesteps, disable=not sys.stdout.isatty(), mininterval=1.0)
@@ -272,8 +272,7 @@ class Run:
 
     def log_evaluation(self, step, returns, lengths):
         self.eval_rows.append([step, float(returns.mean()), float(returns.std()), float(lengths.mean())])
-        self.eval_csv.writerow(self.eval_rows[-1])
-        self.eval_file.flush()
+        self.evaluations.write([self.eval_rows[-1]])
         self.writer.add_scalar("eval/return_mean", returns.mean(), step)
         if self.progress.disable:
             self.print_status(step)
@@ -314,7 +313,6 @@ class Run:
     def __exit__(self, *exc):
         self.mujoco_warnings.detach()
         self.progress.close()
-        self.eval_file.close()
         self.instruments.close()
         self.writer.close()
         for component in self.components.values():

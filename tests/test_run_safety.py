@@ -191,11 +191,11 @@ def test_a_csv_row_on_a_full_disk_is_one_line_and_exit_74(td3, tmp_path, monkeyp
     import errno
 
     class FullDisk:
-        def writerow(self, row):
+        def write(self, rows):
             raise OSError(errno.ENOSPC, "No space left on device")
 
     original = runs.open_evaluations
-    monkeypatch.setattr(runs, "open_evaluations", lambda d, rows: (original(d, rows)[0], FullDisk()))
+    monkeypatch.setattr(runs, "open_evaluations", lambda d, rows: (original(d, rows), FullDisk())[1])
     assert main_in_process(td3, TINY_ARGS, tmp_path, monkeypatch) == errors.EXIT_DISK_FULL
     assert "no space left on the disk of" in one_error_line(capsys)
 
