@@ -20,7 +20,6 @@ from aeq_utils.bias import FreshEpisodeBiasMeter
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
 from aeq_utils.device import choose_device
-from aeq_utils.errors import UsageError
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp
 from aeq_utils.runs import Run
@@ -45,7 +44,7 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to capture videos of the agent performances (check out `videos` folder)"""
+    """whether to capture videos of the agent performances (into the run folder's `videos/`)"""
     save_model: bool = False
     """whether to save the actor, the critics and the args into `runs/{run_name}`"""
 
@@ -121,29 +120,30 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # REDQ's clamp of the policy's log standa
 
 
 def check_args(args: Args) -> None:
-    check_run_args(args, positive=("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio",
-                                   "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau",
-                                   "bias_eval_states", "track_frequency"),
-                   non_negative=("alpha", "learning_starts", "bias_eval_frequency", "checkpoint_frequency"))
+    problems = check_run_args(
+        args, positive=("total_timesteps", "buffer_size", "batch_size", "num_q", "num_min", "utd_ratio",
+                        "policy_frequency", "eval_frequency", "eval_episodes", "learning_rate", "tau",
+                        "bias_eval_states", "track_frequency"),
+        non_negative=("alpha", "learning_starts", "bias_eval_frequency", "checkpoint_frequency"))
     if args.q_target in STD_TARGETS and args.num_q < 2:
-        raise UsageError(f"--q-target {args.q_target} needs the critics' standard deviation: --num-q must be >= 2")
+        problems.append(f"--q-target {args.q_target} needs the critics' standard deviation: --num-q must be >= 2")
     if args.q_target == "redq" and args.num_min > args.num_q:
-        raise UsageError(f"--num-min {args.num_min} is larger than the ensemble (--num-q {args.num_q})")
+        problems.append(f"--num-min {args.num_min} is larger than the ensemble (--num-q {args.num_q})")
     if args.autotune and args.alpha != Args.alpha:
-        raise UsageError(f"--alpha {args.alpha} is tuned away by autotuning: add --no-autotune to fix alpha")
+        problems.append(f"--alpha {args.alpha} is tuned away by autotuning: add --no-autotune to fix alpha")
     if not args.autotune and args.target_entropy is not None:
-        raise UsageError("--target-entropy only matters with autotuning: drop --no-autotune or --target-entropy")
+        problems.append("--target-entropy only matters with autotuning: drop --no-autotune or --target-entropy")
     if args.bias_alpha is not None and args.bias_alpha < 0:
-        raise UsageError(f"--bias-alpha must not be negative, got {args.bias_alpha}")
-    check_env(args, "AEQ-SAC")
+        problems.append(f"--bias-alpha must not be negative, got {args.bias_alpha}")
+    check_env(args, "AEQ-SAC", problems)  # raises every problem found, each on its own line
 
 
-def make_env(env_id, seed, capture_video=False, run_name=None):
+def make_env(env_id, seed, video_folder=None):
     def thunk():
-        if capture_video:
+        if video_folder is not None:
             os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen on a headless machine
             env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+            env = gym.wrappers.RecordVideo(env, str(video_folder))
         else:
             env = gym.make(env_id)
         env = gym.wrappers.RecordEpisodeStatistics(env)
@@ -488,12 +488,12 @@ def evaluate(actor, env, episodes, device):
 
 
 def train(args: Args):
-    run = Run(args, SCRIPT)  # runs/{run_name} (or the --resume folder, with its checkpoint)
+    device = choose_device(args.cuda, args.torch_deterministic)
+    run = Run(args, SCRIPT, device)  # runs/{run_name} or the --resume folder with its checkpoint, for this process
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    device = choose_device(args.cuda, args.torch_deterministic)
-    env = make_env(args.env_id, args.seed, args.capture_video, run.name)()
+    env = make_env(args.env_id, args.seed, run.video_folder if args.capture_video else None)()
     eval_env = make_env(args.env_id, args.seed + 100)()
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
@@ -504,7 +504,7 @@ def train(args: Args):
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
     # what a checkpoint saves; resuming restores them and returns the observation the run stopped at
-    obs = run.start({"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, obs, instruments, device)
+    obs = run.start({"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, obs, instruments)
 
     with run:  # closes the logs, the instruments and the envs however the loop ends
         for global_step in run.steps():

@@ -1,5 +1,5 @@
-"""The paper's rows (variants: script, flags, colour, paper row) and grids, and a grid's runs. No torch here:
-scripts/report.py reads the colours and rows without loading the scripts."""
+"""The paper's rows (variants: script, flags, colour, paper row) and grids, and a grid's runs (GridRun). No torch
+here: scripts/report.py reads the colours and rows without loading the scripts."""
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,7 +74,8 @@ GRIDS = {
 
 
 @dataclass(frozen=True)
-class Run:
+class GridRun:
+    """One run of a grid: an env, a row (variant) and a seed; its folder's name and its script's command."""
     env_id: str
     variant: str
     seed: int
@@ -125,4 +126,4 @@ def expand(table=None, fig=None, script=None, env_ids=None, variants=None, seeds
     for v in grid.variants:
         if not (ROOT / VARIANTS[v].script).exists():
             raise UsageError(f"{VARIANTS[v].script} (needed by {v}) is not in {ROOT}")
-    return [Run(e, v, s) for e in grid.env_ids for v in grid.variants for s in seeds], grid.not_run
+    return [GridRun(e, v, s) for e in grid.env_ids for v in grid.variants for s in seeds], grid.not_run

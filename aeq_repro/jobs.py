@@ -1,5 +1,5 @@
-"""The job that runs one script command (submitit can checkpoint and requeue it), and the local and Slurm
-executors."""
+"""The job that runs one script command (submitit can checkpoint and requeue it), what became of it (Attempt),
+and the local and Slurm executors."""
 import os
 import shlex
 import signal
@@ -7,6 +7,7 @@ import socket
 import subprocess
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import submitit
@@ -14,18 +15,35 @@ from submitit.core.job_environment import JobEnvironment
 
 from aeq_repro import ledger
 from aeq_repro.grid import ROOT
-from aeq_repro.ledger import LOGS, RUNS
+from aeq_repro.ledger import LOGS, Outcome
 from aeq_repro.live import HEARTBEAT_S, last_line, sweep_file
-from aeq_repro.plan import TO_RUN, State, aside, checkpoint_step, plan_run, read_final
-from aeq_utils.errors import UsageError
+from aeq_repro.plan import TO_RUN, State, plan_run
+from aeq_utils.errors import EXIT_BUSY, UsageError
+from aeq_utils.run_folder import LOCK_FD, RUNS, RunFileError, aside, checkpoint_step, finished, hold, read_final
 
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
+REQUEUE_WAIT_S = 90  # after Slurm's SIGTERM stopped the script: the wait for submitit's requeue signal
+
+
+@dataclass
+class Attempt:
+    """What became of one start of a run's job, decided where the job ends; the ledger records it, and the
+    progress lines and the summary show it as it is."""
+    outcome: Outcome
+    how: State | None  # the run's state when the job started (None: it did not look)
+    exit: int | None = None
+    message: str = ""  # the script's last line of output, or why it did not run
+    final: dict | None = None  # a done run's final.json
+
+    def describe(self):
+        return ledger.describe({"kind": self.outcome, "exit": self.exit, "message": self.message})
 
 
 class RunJob(submitit.helpers.Checkpointable):
-    """Runs a script command in `cwd`, its output appended to `log`. The run's state is planned again when the job
-    starts (plan_run(), as the sweep's planner does), so a job that Slurm requeues resumes from the last
-    checkpoint."""
+    """Runs a script command in `cwd`, its output appended to `log`, holding the run folder's lock (run_folder.hold)
+    from before any rename until the script has ended, and handing it to the script. The run's state is planned
+    again when the job starts (plan_run(), as the sweep's planner does), so a job that Slurm requeues resumes from
+    the last checkpoint."""
 
     def __init__(self, run, command, cwd, log, env, planned, move_aside=None, job=None):
         self.run, self.command, self.cwd, self.log, self.env = run, list(command), str(cwd), str(log), dict(env)
@@ -49,32 +67,41 @@ class RunJob(submitit.helpers.Checkpointable):
     def __call__(self):
         os.chdir(self.cwd)
         run_dir = RUNS / self.name
+        try:
+            lock = hold(run_dir)
+        except UsageError as e:
+            if e.exit_code != EXIT_BUSY:
+                raise
+            ledger.end(self.name, ledger.begin(self.name, None, checkpoint_step(run_dir), self.job), Outcome.BUSY,
+                       EXIT_BUSY, checkpoint_step(run_dir), str(e))
+            return Attempt(Outcome.BUSY, None, EXIT_BUSY, str(e))
+        with lock:
+            return self.attempt(run_dir, lock)
+
+    def attempt(self, run_dir, lock):
         self.start_over()
         plan = plan_run(self.run, self.planned, self.command)
         if plan.state is State.DONE:
-            return {"status": "done", "state": "done", **read_final(run_dir)}
-        if plan.state not in TO_RUN:
-            raise RuntimeError(f"{self.name}: {plan.state}: {plan.note}")
+            return Attempt(Outcome.DONE, plan.state, 0, plan.note, read_final(run_dir))
+        if plan.state not in TO_RUN:  # it changed since the sweep planned it: mismatched, say
+            return Attempt(Outcome.REFUSED, plan.state, None, f"found {plan.state} when its job started: {plan.note}")
         if plan.state is State.RERUN:
-            os.rename(run_dir, aside(run_dir))  # keep what the failed attempt wrote
-        how = str(plan.state) if plan.state is not State.NEW else "fresh"
+            os.rename(run_dir, aside(run_dir, "failed"))  # keep what the failed attempt wrote
         if sweep_file(self.name, "stop").exists():  # the sweep was stopped before this job started its script
-            return {"status": "stopped", "state": how}
-        attempt = ledger.begin(self.name, how, checkpoint_step(run_dir), self.job)
-        rc, message, stopped = self.run_script(plan.command, how)
-        kind = ledger.classify(rc, message, (run_dir / "final.json").exists())
-        if stopped and kind in ("killed", "terminated"):  # stopped before the script could write a checkpoint
-            kind = "interrupted"
-        ledger.end(self.name, attempt, kind, rc, checkpoint_step(run_dir), message)
-        if kind == "done":
-            return {"status": "done", "state": how, **read_final(run_dir)}
-        if kind == "stopped" or stopped and kind == "interrupted":
-            if os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
-                time.sleep(STOP_TIMEOUT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
-            return {"status": "stopped", "state": how}
-        raise RuntimeError(f"{self.name}: {Path(plan.command[1]).name} {kind}, exit {rc}: {message} (log: {self.log})")
+            return Attempt(Outcome.STOPPED, plan.state, None, "stopped before its script started")
+        attempt = ledger.begin(self.name, str(plan.state), checkpoint_step(run_dir), self.job)
+        rc, message, stopped = self.run_script(plan.command, plan.state, lock)
+        try:
+            done = finished(run_dir, self.planned.total_timesteps)
+        except RunFileError:
+            done = False
+        outcome = ledger.outcome(rc, message, done, stopped)
+        ledger.end(self.name, attempt, outcome, rc, checkpoint_step(run_dir), message)
+        if outcome in (Outcome.STOPPED, Outcome.INTERRUPTED) and os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
+            time.sleep(REQUEUE_WAIT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
+        return Attempt(outcome, plan.state, rc, message, read_final(run_dir) if outcome is Outcome.DONE else None)
 
-    def run_script(self, command, how):
+    def run_script(self, command, how, lock):
         """(exit code, the last line of its output, whether the sweep asked it to stop)."""
         usr_sig = getattr(signal, "SIG" + JobEnvironment.USR_SIG)  # submitit's timeout and preemption signal
         stop_file, alive = sweep_file(self.name, "stop"), sweep_file(self.name, "alive")
@@ -84,10 +111,12 @@ class RunJob(submitit.helpers.Checkpointable):
             log.flush()
             start = log.tell()
             # the script ignores submitit's signal (its default action would kill it without a checkpoint):
-            # checkpoint() below stops it with SIGTERM instead
-            # a None in self.env unsets the variable (the local executor hides the GPUs otherwise)
-            env = {k: v for k, v in {**os.environ, **self.env, "PYTHONUNBUFFERED": "1"}.items() if v is not None}
+            # checkpoint() below stops it with SIGTERM instead. A None in self.env unsets the variable (the local
+            # executor hides the GPUs otherwise); the script takes over the folder's lock by LOCK_FD.
+            env = {k: v for k, v in {**os.environ, **self.env, "PYTHONUNBUFFERED": "1",
+                                     LOCK_FD: str(lock.fileno())}.items() if v is not None}
             self._proc = subprocess.Popen(command, cwd=self.cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                          pass_fds=(lock.fileno(),),
                                           preexec_fn=lambda: signal.signal(usr_sig, signal.SIG_IGN))
             stopped, beat = False, 0.0
             try:
@@ -121,11 +150,12 @@ class RunJob(submitit.helpers.Checkpointable):
                 proc.wait(timeout=STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 pass  # requeue anyway: the next attempt resumes from the last periodic checkpoint
+        rc = None if proc is None else proc.returncode
         with open(self.log, "a") as log:
-            log.write(f"=== exit {proc.returncode if proc else None}, requeued by submitit\n")
-        history, open_ = ledger.read(self.name)
+            log.write(f"=== exit {rc}, requeued by submitit\n")
+        _, open_ = ledger.read(self.name)
         for attempt in (a for a, e in open_.items() if e.get("job") == self.job):
-            ledger.end(self.name, attempt, "stopped", proc.returncode, checkpoint_step(RUNS / self.name),
+            ledger.end(self.name, attempt, Outcome.STOPPED, rc, checkpoint_step(RUNS / self.name),
                        "requeued by submitit")
         return submitit.helpers.DelayedSubmission(RunJob(self.run, self.command, self.cwd, self.log, self.env,
                                                          self.planned, None, self.job))
@@ -134,20 +164,21 @@ class RunJob(submitit.helpers.Checkpointable):
         return {**self.__dict__, "_proc": None}  # a live Popen does not pickle
 
 
-def outcome(job, run_job):
-    """(status, details) of a finished submitit job: done / stopped / failed; a failure's details are its last
-    attempt's record (kind, exit, message), found by the job's id."""
+def ended(job, run_job):
+    """The Attempt of a finished submitit job: what it returned, or, when the job itself died, its attempt's
+    record (found by the job's id; closed as lost if it never ended)."""
     if job.exception() is None:
-        result = job.result()
-        return result["status"], result
+        return job.result()
     name = run_job.name
     history, open_ = ledger.read(name)
     mine = [a for a, e in open_.items() if e.get("job") == run_job.job]
-    if mine:  # the job died without closing its attempt
+    if mine:
         ledger.close_lost(name, mine, checkpoint_step(RUNS / name), "its job died without a report")
         history, _ = ledger.read(name)
     entry = next((e for e in reversed(history) if e.get("job") == run_job.job), None)
-    return "failed", entry or {"kind": "crashed", "exit": None, "message": last_line(str(job.exception()))}
+    if entry is None:
+        return Attempt(Outcome.CRASHED, None, None, last_line(str(job.exception())))
+    return Attempt(entry["kind"], None, entry.get("exit"), entry.get("message") or "")
 
 
 def stop_local(names):

@@ -1,7 +1,6 @@
 """What runs where: the per-run lock a sweep holds from planning a run until it has run (so that two sweeps never
 start one run), the markers and heartbeats of the jobs of earlier sweeps, sacct, and the runs' [status] lines."""
 import contextlib
-import fcntl
 import json
 import os
 import socket
@@ -13,6 +12,7 @@ from submitit.slurm.slurm import SlurmInfoWatcher
 
 from aeq_repro.ledger import LOGS
 from aeq_utils.errors import UsageError
+from aeq_utils.run_folder import last_status, try_lock
 
 HEARTBEAT_S, STALE_S = 30, 300  # a running job touches NAME.alive this often; older than STALE_S: dead
 # sacct states of a job that will still run (PREEMPTED is final: a requeued job shows REQUEUED, then PENDING)
@@ -43,15 +43,15 @@ class Locks:
             path.parent.mkdir(parents=True, exist_ok=True)
             f = open(path, "a")
             try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                locked = try_lock(f, path)
+            except UsageError:
+                f.close()
+                raise
+            if locked:
                 self.held[name] = f
-            except BlockingIOError:
+            else:
                 f.close()
                 elsewhere.add(name)
-            except OSError as e:  # Lustre mounted without -o flock, say: nothing would keep two sweeps apart
-                f.close()
-                raise UsageError(f"cannot lock {path} ({e.strerror}): sweep from a folder whose filesystem has "
-                                 "file locks (flock; Lustre: mounted with -o flock)") from None
         if dry_run:
             self.release()
         return elsewhere
@@ -67,7 +67,7 @@ def write_marker(name, executor, job_id):
                                                    "host": socket.gethostname()}))
 
 
-def live_jobs(names, locked_elsewhere=()):
+def live_jobs(names, locked_elsewhere=(), dry_run=False):
     """{name: description} of the runs another sweep holds, or whose last job still runs: a local job's
     controller by its pid on this host, by its heartbeat on another; a Slurm job by sacct."""
     live = {n: "planned or run by another sweep (it holds runs/sweep/NAME.lock)" for n in locked_elsewhere}
@@ -84,17 +84,20 @@ def live_jobs(names, locked_elsewhere=()):
         elif m["host"] == socket.gethostname():
             if submitit_alive(int(m["job_id"])):
                 live[name] = f"in another sweep on this machine (pid {m['job_id']})"
-        elif (age := heartbeat_age(name)) is not None and age < STALE_S:
+        elif (age := heartbeat_age(name, dry_run)) is not None and age < STALE_S:
             live[name] = f"in a sweep on {m['host']} (pid {m['job_id']}, its heartbeat {age:.0f} s ago)"
     return {n: f"{d}: {run_status(n) or 'no [status] line in its log yet'}" for n, d in live.items()}
 
 
-def heartbeat_age(name):
-    """Seconds since the job's last heartbeat by the filesystem's clock, the one that stamped it; None without."""
+def heartbeat_age(name, dry_run=False):
+    """Seconds since the job's last heartbeat by the filesystem's clock, the one that stamped it (a dry run, which
+    writes nothing, by this host's); None without."""
     try:
         beat = sweep_file(name, "alive").stat().st_mtime
     except FileNotFoundError:
         return None
+    if dry_run:
+        return time.time() - beat
     (LOGS / ".now").touch()
     return (LOGS / ".now").stat().st_mtime - beat
 
@@ -148,19 +151,18 @@ def log_tail(path, lines=15):
 
 
 def run_status(name, now=None):
-    """The last `[status] step k/n (p%)  ... steps/s  ETA ...  last eval ...` line the script wrote to
-    runs/sweep/NAME.log, its fields joined by commas (with the line's age when it is over a minute), or None."""
+    """The last [status] line the script wrote to runs/sweep/NAME.log, its fields joined by commas (with the line's
+    age when it is over a minute), or None."""
     path = sweep_file(name, "log")
     try:
         with open(path, "rb") as f:
             f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))  # the end only: a log may be large
-            tail = f.read().decode(errors="replace")
+            fields = last_status(f.read().decode(errors="replace"))
         age = (now or time.time()) - path.stat().st_mtime
     except OSError:
         return None
-    found = [line.split("[status] ", 1)[1].strip() for line in tail.splitlines() if "[status] " in line]
-    if not found:
+    if fields is None:
         return None
     minutes = int(age // 60)
     ago = (f" ({minutes} min ago)" if minutes < 120 else f" ({minutes // 60} h ago)") if age >= 60 else ""
-    return ", ".join(found[-1].split("  ")) + ago
+    return ", ".join(fields) + ago

@@ -3,18 +3,18 @@ plan_run(): a run's state from its folder and attempt record, which the sweep's 
 import dataclasses
 import enum
 import importlib
-import itertools
-import json
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from aeq_repro import ledger
 from aeq_repro.grid import ROOT, VARIANTS
+from aeq_repro.ledger import Outcome
 from aeq_utils.cli import flag, parse_flags, saved_args
 from aeq_utils.errors import UsageError
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
 from aeq_utils.run_flags import FREE_ON_RESUME, contradictions
+from aeq_utils.run_folder import CHECKPOINT, FINAL, RUNS, RunFileError, aside, checkpoint_step, finished, read_final
 
 EXIT_BAD_EXTRA = 2  # a flag after -- that a script of the grid does not take, or a value it refuses
 SWEEP_FIELDS = ("run_name", "exp_name", "env_id", "seed", "resume", "checkpoint_frequency")  # set per run
@@ -94,27 +94,11 @@ def planned_args(runs, checkpoint_frequency, extra, sweep_flags=()):
                 checked.add(key)
                 try:
                     script_module(run.script).check_args(args)
-                except UsageError as e:
-                    raise UsageError(f"{run.script} refuses the planned run {run.name}: {e}", EXIT_BAD_EXTRA) from None
+                except UsageError as e:  # each of its problems on its own line
+                    raise UsageError("\n".join(f"{run.script} refuses the planned run {run.name}: {problem}"
+                                                for problem in str(e).splitlines()), EXIT_BAD_EXTRA) from None
             planned[run.name] = args
     return planned
-
-
-def checkpoint_step(run_dir):
-    """The global step of runs/NAME/checkpoint.pt (mmap: cheap even for a large buffer), None without one."""
-    path = Path(run_dir) / "checkpoint.pt"
-    if not path.exists():
-        return None
-    import torch
-    try:
-        return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
-    except Exception:  # unreadable (the script says why when it resumes)
-        return None
-
-
-def aside(run_dir, kind="failed"):
-    """The first free runs/NAME.{kind}-N, where a failed (or mismatched) run's folder is kept."""
-    return next(p for n in itertools.count(1) if not (p := Path(f"{run_dir}.{kind}-{n}")).exists())
 
 
 def show(value):
@@ -123,11 +107,11 @@ def show(value):
 
 def folder_state(run_dir, planned):
     """(state, note) of the folder against the planned Args: new, rerun, mismatched, done, extend or resume."""
-    has_final, has_checkpoint = (run_dir / "final.json").exists(), (run_dir / "checkpoint.pt").exists()
     if not run_dir.exists():
         return State.NEW, ""
-    if not has_final and not has_checkpoint:  # failed before its first checkpoint: nothing to resume
-        return State.RERUN, f"moving the failed {run_dir} to {aside(run_dir)}"
+    has_checkpoint = (run_dir / CHECKPOINT).exists()
+    if not has_checkpoint and not (run_dir / FINAL).exists():  # failed before its first checkpoint
+        return State.RERUN, f"moving the failed {run_dir} to {aside(run_dir, 'failed')}"
     try:
         saved = saved_args(type(planned), run_dir, type(planned).__module__)  # the script's name: aeq_td3
     except UsageError as e:
@@ -136,32 +120,33 @@ def folder_state(run_dir, planned):
               + (" (a run's budget only grows)" if k == "total_timesteps" else "")
               for k, old, new in contradictions(saved, planned, run_dir.name)]
     total, run_total = planned.total_timesteps, saved.total_timesteps
-    if not differ and has_final and total > run_total and not has_checkpoint:
-        differ = [f"--total-timesteps {run_total} in the run, {total} planned, and no checkpoint.pt to extend it from"]
+    try:
+        done = finished(run_dir, run_total)
+    except RunFileError:  # an unreadable final.json: the checkpoint, if any, resumes the run
+        done = False
+    if not differ and done and total > run_total and not has_checkpoint:
+        differ = [f"--total-timesteps {run_total} in the run, {total} planned, and no {CHECKPOINT} to extend it from"]
     if differ:
         return State.MISMATCHED, "; ".join(differ)
-    if has_final and total == run_total:
+    if done and total == run_total:
         final = read_final(run_dir)
-        score = final.get("final_score", float("nan"))
-        return State.DONE, f"final score {score:.1f} at step {final.get('global_step')}"
+        return State.DONE, f"final score {final['final_score']:.1f} at step {final['global_step']}"
+    if not done and not has_checkpoint:
+        return State.RERUN, f"moving the unfinished {run_dir} (no {CHECKPOINT}) to {aside(run_dir, 'failed')}"
     changes = [f"{flag(k)} {show(getattr(planned, k))} (was {show(getattr(saved, k))})"
                for k in FREE_ON_RESUME[1:] if getattr(saved, k) != getattr(planned, k)]
     also = f", with {', '.join(changes)}" if changes else ""
-    if has_final:
+    if done:
         return State.EXTEND, f"from {run_total} to {total} steps{also}"
     step = checkpoint_step(run_dir)
     return State.RESUME, f"at step {step if step is not None else '?'} of {total}{also}"
-
-
-def read_final(run_dir):
-    return json.loads((Path(run_dir) / "final.json").read_text())
 
 
 @dataclass
 class Plan:
     """A run's state and what is shown beside its name; for the states that run: the command, and the kind of
     folder its job first moves the run's folder aside to (--rerun-mismatched/-failed)."""
-    run: object
+    run: object  # the GridRun
     state: State
     note: str = ""
     planned: object = None  # the run's Args
@@ -173,7 +158,7 @@ def plan_run(run, planned, command, live=None, rerun_mismatched=False, rerun_fai
     """The run's state, in this order: running (`live`: a description, or None); done or mismatched (the folder
     against the plan); diverged or failed 3 times (its attempt record); extend, resume, rerun or new. The
     sweep's planner calls it, and each run's job again when it starts (a requeued job resumes)."""
-    name, run_dir = run.name, ledger.RUNS / run.name
+    name, run_dir = run.name, RUNS / run.name
     if live is not None:
         return Plan(run, State.RUNNING, live)
     state, note = folder_state(run_dir, planned)
@@ -189,22 +174,23 @@ def plan_run(run, planned, command, live=None, rerun_mismatched=False, rerun_fai
         step = checkpoint_step(run_dir)
         if not dry_run:
             ledger.close_lost(name, open_, step)
-        history += [{**e, "kind": "lost", "exit": None, "end_step": step or 0,
+        history += [{**e, "kind": Outcome.LOST, "exit": None, "end_step": step or 0,
                      "message": "ended without a report (its job or sweep was killed)"} for e in open_.values()]
     last, streak = ledger.last_outcome(history), ledger.failure_streak(history)
-    if last is not None and last["kind"] == "diverged" or streak >= ledger.MAX_FAILURES:
-        diverged = last["kind"] == "diverged"
+    if last is not None and last["kind"] is Outcome.DIVERGED or streak >= ledger.MAX_FAILURES:
+        diverged = last["kind"] is Outcome.DIVERGED
         why = ledger.describe(last) if diverged else f"failed {streak} times, the last: {ledger.describe(last)}"
         if not rerun_failed:
             return Plan(run, State.DIVERGED if diverged else State.FAILED,
                         f"{why}; left alone (--rerun-failed starts it again from step 0)")
-        moving = f", moving {run_dir} to {aside(run_dir)}" if run_dir.exists() else ""
+        moving = f", moving {run_dir} to {aside(run_dir, 'failed')}" if run_dir.exists() else ""
         return Plan(run, State.RERUN, f"--rerun-failed after it {why}{moving}", planned, command, "failed")
     if streak:
         note += (f" (failed {'once' if streak == 1 else f'{streak} times'} without progress, the last: "
                  f"{ledger.describe(last)}; left alone after {ledger.MAX_FAILURES})")
-    if state in (State.EXTEND, State.RESUME):  # the budget given explicitly: on --resume an absent flag keeps
-        given = any(a == "--total-timesteps" or a.startswith("--total-timesteps=") for a in command)  # the run's
+    if state in (State.EXTEND, State.RESUME):
+        # the budget given explicitly: on --resume an absent flag keeps the run's
+        given = any(a == "--total-timesteps" or a.startswith("--total-timesteps=") for a in command)
         command = [*command, *([] if given else ["--total-timesteps", str(planned.total_timesteps)]),
                    "--resume", str(run_dir)]
     return Plan(run, state, note.lstrip(), planned, command)

@@ -2,7 +2,6 @@
 familiarity.csv, the TensorBoard scalars of Fig. 5), grouped into configurations: the rows of the table."""
 import csv
 import json
-import re
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -11,15 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
+from aeq_utils import run_folder
 from aeq_utils.errors import UsageError
 from aeq_utils.run_flags import FREE_ON_RESUME
+from aeq_utils.run_folder import ARGS, EVALUATIONS, TENSORBOARD_EVENTS, RunFileError
 
-LAST_EVALUATIONS = 10  # the paper's score: the average of a run's last 10 evaluations
-EVALUATION_COLUMNS = ["global_step", "return_mean"]
-OPTIONAL_CSVS = {"bias": ["global_step", "bias_mean", "normalized_bias_mean"],
-                 "familiarity": ["global_step", "index", "transition", "count", "familiarity"]}
+# the instruments' files: {name: (file, the columns the report reads)}
+OPTIONAL_CSVS = {
+    "bias": (run_folder.BIAS, ["global_step", "bias_mean", "normalized_bias_mean"]),
+    "familiarity": (run_folder.FAMILIARITY, ["global_step", "index", "transition", "count", "familiarity"])}
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
-MOVED_ASIDE = re.compile(r"\.(failed|mismatched)-\d+$")  # scripts/sweep.py's folders of earlier attempts
 # the Args fields a cell does not compare (every other field is the configuration): the folder's, and the
 # flags a resume may change without changing the learning, except the budget (a 100k trial is no 2M run)
 NOT_CONFIGURATION = {"seed", "run_name", "resume"} | (set(FREE_ON_RESUME) - {"total_timesteps"})
@@ -30,7 +30,8 @@ def warn(message):
 
 
 @dataclass
-class Run:
+class RunResult:
+    """What the report read from one run folder."""
     folder: Path
     env_id: str
     exp_name: str
@@ -51,7 +52,7 @@ class Run:
 
     @property
     def score(self):
-        return float(np.mean(self.returns[-LAST_EVALUATIONS:]))
+        return run_folder.score(self.returns)
 
     @property
     def last_step(self):
@@ -79,13 +80,10 @@ def numbers(fields, at):
 
 
 def read_csv(path, columns):
-    """{column: float array} of a CSV's rows, or None when it lacks a column or cannot be read.
-
-    A row with the wrong number of fields or a non-number (a run killed in the middle of a line) is dropped
-    with a warning naming the file."""
+    """{column: float array} of a CSV's rows, or None when it lacks a column or cannot be read. A row cut short
+    (run_folder.read_rows) or holding a non-number is dropped with a warning naming the file."""
     try:
-        with open(path, newline="") as f:
-            header, *lines = list(csv.reader(f)) or [[]]
+        header, lines, dropped = run_folder.read_rows(path)
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         warn(f"{path}: unreadable ({e})")
         return None
@@ -94,10 +92,9 @@ def read_csv(path, columns):
         warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
         return None
     at = [header.index(c) for c in columns]
-    rows = [numbers(line, at) if len(line) == len(header) else None for line in lines]
-    kept = [row for row in rows if row is not None]
-    if len(kept) < len(rows):
-        dropped = len(rows) - len(kept)
+    kept = [row for row in (numbers(line, at) for line in lines) if row is not None]
+    dropped += len(lines) - len(kept)
+    if dropped:
         warn(f"{path}: dropped {dropped} truncated or malformed row{'s' if dropped > 1 else ''}")
     table = np.array(kept, dtype=float).reshape(-1, len(columns))
     return dict(zip(columns, table.T))
@@ -105,7 +102,7 @@ def read_csv(path, columns):
 
 def read_scalars(folder, tags):
     """{tag: (steps, values)} of the TensorBoard scalars among `tags` in the folder's event files."""
-    if not any(folder.glob("events.out.tfevents.*")):
+    if not any(folder.glob(TENSORBOARD_EVENTS)):
         return {}
     from tensorboard.backend.event_processing import event_accumulator
 
@@ -121,16 +118,12 @@ def read_scalars(folder, tags):
 
 
 def is_finished(folder, total_timesteps):
-    """final.json, which the scripts write last, and at the run's budget (a resume removes it first)."""
+    """run_folder.finished, an unreadable final.json warned about and taken as unfinished."""
     try:
-        final = json.loads((folder / "final.json").read_text())
-    except FileNotFoundError:
+        return run_folder.finished(folder, total_timesteps)
+    except RunFileError as e:
+        warn(f"{folder}: {e}: taken as unfinished")
         return False
-    except (OSError, ValueError) as e:
-        warn(f"{folder}: final.json unreadable ({e}): taken as unfinished")
-        return False
-    reached = final.get("global_step") if isinstance(final, dict) else None
-    return total_timesteps is None or reached is None or reached >= total_timesteps
 
 
 def run_folders(runs_dir):
@@ -139,10 +132,10 @@ def run_folders(runs_dir):
     (NAME.failed-N, NAME.mismatched-N: the same seed again)."""
     runs = []
     for d in [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]:
-        if not (d / "args.json").exists():
-            if (d / "evaluations.csv").exists() or any(d.glob("events.out.tfevents.*")):
-                warn(f"{d}: no args.json: not a run, skipped")
-        elif d != runs_dir and MOVED_ASIDE.search(d.name):
+        if not (d / ARGS).exists():
+            if (d / EVALUATIONS).exists() or any(d.glob(TENSORBOARD_EVENTS)):
+                warn(f"{d}: no {ARGS}: not a run, skipped")
+        elif d != runs_dir and run_folder.is_moved_aside(d):
             warn(f"{d}: an earlier attempt that scripts/sweep.py moved aside: skipped")
         else:
             runs.append(d)
@@ -150,29 +143,29 @@ def run_folders(runs_dir):
 
 
 def read_run(folder, optional):
-    """The Run of a folder with args.json, or None (warned) when args.json or evaluations.csv is unusable or holds
-    no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
+    """The RunResult of a folder with args.json, or None (warned) when args.json or evaluations.csv is unusable or
+    holds no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
     try:
-        saved = json.loads((folder / "args.json").read_text())
+        saved = run_folder.read_args(folder)
         args = saved["args"]
         env_id, exp_name, seed = str(args["env_id"]), str(args["exp_name"]), args["seed"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        warn(f"{folder}: args.json unreadable ({type(e).__name__}: {e}): skipped")
+    except (RunFileError, KeyError) as e:
+        warn(f"{folder}: {ARGS} unusable ({e}): skipped")
         return None
-    if not (folder / "evaluations.csv").exists():
-        warn(f"{folder}: no evaluations.csv: skipped")
+    if not (folder / EVALUATIONS).exists():
+        warn(f"{folder}: no {EVALUATIONS}: skipped")
         return None
-    evaluations = read_csv(folder / "evaluations.csv", EVALUATION_COLUMNS)
+    evaluations = read_csv(folder / EVALUATIONS, ["global_step", "return_mean"])
     if evaluations is None or len(evaluations["global_step"]) == 0:
-        warn(f"{folder}: {'evaluations.csv unusable' if evaluations is None else 'no evaluations yet'}: skipped")
+        warn(f"{folder}: {EVALUATIONS + ' unusable' if evaluations is None else 'no evaluations yet'}: skipped")
         return None
     total = args.get("total_timesteps")
     config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.get("script")}
-    run = Run(folder, env_id, exp_name, seed, total, config, evaluations["global_step"], evaluations["return_mean"],
-              is_finished(folder, total), versions=saved.get("versions"))
+    run = RunResult(folder, env_id, exp_name, seed, total, config, evaluations["global_step"],
+                    evaluations["return_mean"], is_finished(folder, total), versions=saved.get("versions"))
     if optional:
-        tables = {name: read_csv(folder / f"{name}.csv", columns) for name, columns in OPTIONAL_CSVS.items()
-                  if (folder / f"{name}.csv").exists()}
+        tables = {name: read_csv(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
+                  if (folder / file).exists()}
         run.optional = {name: t for name, t in tables.items() if t is not None and len(t["global_step"])}
         if scalars := read_scalars(folder, FIG5_TAGS):
             run.optional["scalars"] = scalars
@@ -203,20 +196,26 @@ def by_row(groups):
     return list(rows.values())
 
 
-def group_runs(runs, include_unfinished=False):
-    """[Group] sorted by env, exp_name and label: one per configuration. Raises UsageError when one seed occurs
-    twice in a configuration (naming both folders)."""
+def group_runs(runs, include_unfinished=False, strict=False):
+    """[Group] sorted by env, exp_name and label: one per configuration. A seed that occurs twice in a
+    configuration is named in a warning (both folders) and left out of its row; with `strict`, a UsageError."""
     configurations = defaultdict(list)
     for run in runs:
         configurations[run.env_id, run.exp_name, json.dumps(run.config, sort_keys=True)].append(run)
     groups = []
     for (env_id, exp_name, _), members in configurations.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
-        for first, second in pairwise(members):  # sorted: one seed's runs are neighbours
-            if first.seed == second.seed:
-                raise UsageError(f"{first.folder} and {second.folder} are both seed {first.seed} of one "
-                                 f"configuration ({env_id}, {exp_name}): a cell counts each seed once; move one "
-                                 "of them out of the folder reported")
+        twice = {first.seed for first, second in pairwise(members) if first.seed == second.seed}  # neighbours
+        for seed in sorted(twice, key=str):
+            folders = " and ".join(str(r.folder) for r in members if r.seed == seed)
+            message = (f"{folders} are all seed {seed} of one configuration ({env_id}, {exp_name}): a cell counts "
+                       "each seed once")
+            if strict:
+                raise UsageError(f"{message}; move all but one of them out of the folder reported")
+            warn(f"{message}, so the row leaves them all out (move all but one elsewhere; --strict refuses)")
+        members = [r for r in members if r.seed not in twice]
+        if not members:
+            continue
         counted = members if include_unfinished else [r for r in members if r.finished]
         groups.append(Group(env_id, exp_name, members[0].config, members, counted=counted))
     # two configurations under one row name: label each by the flags where they differ
@@ -238,4 +237,6 @@ def group_runs(runs, include_unfinished=False):
         if len(libraries) > 1:
             warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
                  f"({' | '.join(libraries)}); args.json's \"versions\" says which run used which")
+    if not groups:
+        raise UsageError("nothing to report: every run is a same-seed duplicate")
     return sorted(groups, key=lambda g: (g.env_id, g.exp_name, g.label))

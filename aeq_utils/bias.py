@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from aeq_utils.runs import CsvLog
+from aeq_utils.run_folder import CsvLog
 from aeq_utils.sim_state import set_sim_state
 
 BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",

@@ -3,17 +3,13 @@ CPU, the same files as the run never interrupted.
 
 A checkpoint holds every component's state_dict() (agent, replay buffer, envs, bias meter), the training loop's
 own variables and every global RNG; it is written atomically. The envs are rebuilt by replaying their current
-episode (`EpisodeRecorder`). SIGTERM stops the loop after a whole step, with a checkpoint when they are on.
+episode (`EpisodeRecorder`). SIGTERM and Ctrl-C stop the loop after a whole step, with a checkpoint when they
+are on (`Stop`).
 """
-import contextlib
-import csv
-import errno
-import io
-import json
 import os
 import pickle
 import random
-import shutil
+import signal
 import sys
 from dataclasses import asdict, fields
 
@@ -22,20 +18,35 @@ import numpy as np
 import torch
 
 from aeq_utils.device import device_name
-from aeq_utils.errors import DiskFull, UsageError
+from aeq_utils.errors import UsageError
 from aeq_utils.run_flags import FREE_ON_RESUME
-
-CHECKPOINT, FINAL = "checkpoint.pt", "final.json"  # in the run folder; final.json marks a finished run
-NO_SPACE = (errno.ENOSPC, errno.EDQUOT)  # the errnos of a full disk or quota
+from aeq_utils.run_folder import CHECKPOINT, write_atomically
 
 
-class Sigterm:
-    """Set by the SIGTERM handler main() installs; the training loop stops after the step it is in."""
-    received = False
+class Stop:
+    """Set by the signal handlers main() installs: the training loop stops after the step it is in, with a
+    checkpoint of it when checkpoints are on. SIGTERM always waits for the step; Ctrl-C does only while the run
+    writes checkpoints, and a second Ctrl-C stops at once."""
+    requested = None  # the signal that asked the loop to stop
+    folder = resume = None  # the run's folder once it trains; its resume command when it writes checkpoints
 
     @classmethod
     def handle(cls, signum, frame):
-        cls.received = True
+        if signum == signal.SIGINT and (cls.resume is None or cls.requested is not None):
+            raise KeyboardInterrupt
+        cls.requested = signum
+
+    @classmethod
+    def interrupted(cls):
+        """What a Ctrl-C that stopped the run at once says about going on."""
+        if cls.folder is None:
+            return "interrupted"
+        if cls.resume is None:
+            return (f"interrupted: the logs and evaluations.csv written so far are kept in {cls.folder}; the run "
+                    "cannot be resumed, it wrote no checkpoints (--checkpoint-frequency K would have allowed it)")
+        if not os.path.exists(os.path.join(cls.folder, CHECKPOINT)):
+            return "interrupted again, before the first checkpoint: the run cannot be resumed"
+        return f"interrupted again: the previous checkpoint is kept; continue with: {cls.resume}"
 
 
 def rng_state(generator: np.random.Generator):
@@ -90,36 +101,6 @@ class EpisodeRecorder(gym.Wrapper):
 def checkpoint_due(step, args, stopping):
     k = args.checkpoint_frequency
     return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
-
-
-def write_atomically(path, write, size=0):
-    """write(f) into a temporary file, fsync, rename over `path`: a kill at any instant leaves the old file whole.
-    If the disk fills up, the temporary file is removed and DiskFull says how much `size` (bytes) needs."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-    except Exception as e:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
-        # torch.save reports a full disk as a RuntimeError ("unexpected pos"), not as ENOSPC
-        if (isinstance(e, OSError) and e.errno in NO_SPACE) or free < size:
-            raise DiskFull(path, size, free) from None
-        raise
-    os.replace(tmp, path)
-    dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a crash
-    finally:
-        os.close(dir_fd)
-
-
-def write_json(path, obj):
-    text = json.dumps(obj, indent=1).encode()
-    write_atomically(path, lambda f: f.write(text), len(text))
 
 
 def tensor_bytes(obj):
@@ -216,22 +197,3 @@ def restore_training_state(ckpt, components, device):
         print(f"warning: the run computed on {made_on} and resumes on {resumed_on}: floats round differently "
               "there, so it will not match an uninterrupted run", file=sys.stderr)
     return ckpt["global_step"], to_device(ckpt["loop"], device)
-
-
-def keep_rows_through(path, step):
-    """Rewrites the CSV at `path` (if any) without its rows after global step `step`, which a resume recomputes."""
-    if not os.path.exists(path):
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    text = io.StringIO()
-    # a row cut short by the kill has fewer fields than the header: drop it too
-    csv.writer(text).writerows([rows[0], *(r for r in rows[1:] if len(r) == len(rows[0]) and int(r[0]) <= step)])
-    data = text.getvalue().encode()
-    write_atomically(path, lambda f: f.write(data), len(data))
-
-
-def remove_if_present(*paths):
-    for path in paths:
-        if os.path.exists(path):
-            os.remove(path)

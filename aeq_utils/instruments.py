@@ -5,7 +5,7 @@ steps into familiarity.csv. Neither changes the run it measures.
 import torch
 
 from aeq_utils.bias import BIAS_SEED_OFFSET
-from aeq_utils.runs import CsvLog
+from aeq_utils.run_folder import BIAS, FAMILIARITY, CsvLog
 
 FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
 
@@ -38,9 +38,9 @@ class Instruments:
         self.meter = self.tracker = None
         if args.bias_eval_frequency:
             self.meter = meter_class(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
-                                     f"{run_dir}/bias.csv", **meter_options)
+                                     f"{run_dir}/{BIAS}", **meter_options)
         if args.track_indices:
-            self.tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/familiarity.csv")
+            self.tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/{FAMILIARITY}")
         self.components = {} if self.meter is None else {"bias_meter": self.meter}  # what a checkpoint saves
 
     def maybe_record(self, step, agent, rb, run):

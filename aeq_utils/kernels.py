@@ -40,8 +40,8 @@ class EnsembleMLP(torch.autograd.Function):
         x, w1, h1, w2, h2, w3 = ctx.saved_tensors
         need = ctx.needs_input_grad
         grads = [None] * 8
-        if need[6]:
-            grads[6] = torch.bmm(h2.transpose(1, 2), grad_q)
+        if need[6]:  # h2^T grad_q as the transpose of grad_q^T h2: the same bits, MKL's one-column bmm is 10x slower
+            grads[6] = torch.bmm(grad_q.transpose(1, 2), h2).view_as(w3)
         if need[7]:
             grads[7] = grad_q.sum(dim=1, keepdim=True)
         if not any(need[:6]):

@@ -12,11 +12,11 @@ import os
 
 import mujoco
 
-LOG = "mujoco_warnings.txt"  # in the run folder
+from aeq_utils.run_folder import MUJOCO_WARNINGS
 
 
 class MujocoWarnings:
-    """mju_user_warning: each distinct message once, into the run folder's LOG, or held until there is one."""
+    """mju_user_warning: each distinct message once, into the run folder's file, or held until there is one."""
 
     def __init__(self):
         self.seen, self.pending, self.path = set(), [], None
@@ -35,8 +35,8 @@ class MujocoWarnings:
             f.writelines(f"MuJoCo warning: {m.strip()}\n" for m in messages)
 
     def into(self, run_dir):
-        """From now on, into run_dir's LOG, starting with the warnings held so far."""
-        self.path = os.path.join(run_dir, LOG)
+        """From now on, into run_dir's MUJOCO_WARNINGS, starting with the warnings held so far."""
+        self.path = os.path.join(run_dir, MUJOCO_WARNINGS)
         if self.pending:
             self.write(self.pending)
         self.pending = []

@@ -4,33 +4,29 @@ The scripts' train() makes a `Run`, hands it the components a checkpoint saves (
 per piece of the loop: `log_episode`, `record` (a step's update statistics), `log_training`, `evaluation_due` /
 `log_evaluation`, `maybe_checkpoint`, and `finish`.
 """
-import csv
-import datetime
 import importlib.metadata
-import io
-import json
 import os
 import subprocess
 import sys
 import time
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 
-from aeq_utils.checkpoint import (CHECKPOINT, FINAL, Sigterm, checkpoint_due, keep_rows_through, load_checkpoint,
-                                  remove_if_present, restore_training_state, save_checkpoint, tensor_bytes,
-                                  to_device, training_state, write_atomically, write_json)
-from aeq_utils.errors import Preempted, TrainingDiverged, UsageError
+from aeq_utils import run_folder as folder
+from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore_training_state, save_checkpoint,
+                                  tensor_bytes, to_device, training_state)
+from aeq_utils.errors import Stopped, TrainingDiverged
+from aeq_utils.memory import check_fits
 from aeq_utils.mujoco_warnings import mujoco_warnings_into
 
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
-EVALUATION_COLUMNS = ["global_step", "return_mean", "return_std", "length_mean"]  # evaluations.csv
 STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
 NUMERIC_LIBRARIES = ("torch", "gymnasium", "mujoco", "numpy")  # what computes a run's numbers (pinned)
 
@@ -62,8 +58,7 @@ def recorded_versions(run_dir, resumed_at=None):
     runs under other versions (warned: the steps after it are not those the first versions give)."""
     history = []
     if resumed_at is not None:  # its args.json was read and checked by cli.resume_args
-        with open(f"{run_dir}/args.json") as f:
-            history = json.load(f).get("versions", [])  # none in a run made before versions were recorded
+        history = folder.read_args(run_dir).get("versions", [])  # none in a run made before versions were recorded
     now = code_versions()
     if history:
         before = {k: v for k, v in history[-1].items() if k != "from_step"}
@@ -76,36 +71,12 @@ def recorded_versions(run_dir, resumed_at=None):
     return [*history, {"from_step": resumed_at or 0, **now}]
 
 
-class CsvLog:
-    """Rows appended to a CSV file, the header first when the file is empty. The file is opened for each write (a
-    measurement's few rows), so that no handle outlives the run however it ends (a refused resume, an error)."""
-
-    def __init__(self, path, columns):
-        self.path = path
-        if not os.path.exists(path) or os.path.getsize(path) == 0:
-            self.write([columns])
-
-    def write(self, rows):
-        with open(self.path, "a", newline="") as f:
-            csv.writer(f).writerows(rows)
-
-
 def log_familiarity_distribution(writer, familiarity, global_step):
     """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
     writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
     levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
     for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
         writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
-
-
-def open_evaluations(run_dir, rows):
-    """evaluations.csv holding the header and `rows` (a resume drops the rows after its checkpoint), as a CsvLog
-    for the rows to come."""
-    path, text = f"{run_dir}/evaluations.csv", io.StringIO()
-    csv.writer(text).writerows([EVALUATION_COLUMNS, *rows])
-    data = text.getvalue().encode()
-    write_atomically(path, lambda f: f.write(data), len(data))
-    return CsvLog(path, EVALUATION_COLUMNS)
 
 
 def resume_tensorboard(run_dir, step, scalars):
@@ -116,32 +87,6 @@ def resume_tensorboard(run_dir, step, scalars):
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     return writer
-
-
-def make_run_folder(args):
-    """runs/{run_name}, made atomically so that no two runs ever share it: a taken --run-name is an error, a taken
-    default name ({env_id}__{exp_name}__{seed}__{unix time}, two runs started in one second) gets a suffix -2, -3..."""
-    base = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    os.makedirs("runs", exist_ok=True)
-    name, n = base, 1
-    while True:
-        try:
-            os.mkdir(f"runs/{name}")  # atomic: of two runs making one folder, exactly one succeeds
-            return name, f"runs/{name}"
-        except FileExistsError:  # never write into another run's logs
-            if args.run_name:
-                raise UsageError(f"runs/{name} already exists: choose another --run-name") from None
-            n += 1
-            name = f"{base}-{n}"
-
-
-def status_line(step, total, steps_per_s, last_eval):
-    """What a run without a terminal prints, e.g. "[status] step 12000/50000 (24%)  38.2 steps/s  ETA 0:16:35
-    last eval 1234.5 at step 10000" (scripts/sweep.py reads it)."""
-    eta = datetime.timedelta(seconds=round((total - step) / steps_per_s)) if steps_per_s > 0 else "-"
-    evaluation = f"{last_eval[1]:.1f} at step {last_eval[0]}" if last_eval else "-"
-    return (f"[status] step {step}/{total} ({100 * step // total}%)  {steps_per_s:.1f} steps/s  ETA {eta}  "
-            f"last eval {evaluation}")
 
 
 def resume_line(step, total, eval_frequency):
@@ -163,31 +108,53 @@ def curve_line(eval_rows):
 
 
 class Run:
-    """runs/{run_name}: made here (never shared with another run), or the --resume folder with its checkpoint."""
+    """runs/{run_name}: made here (never shared with another run), or the --resume folder with its checkpoint; in
+    both, held by this process alone (run_folder.hold) until the run ends."""
 
-    def __init__(self, args, script):
-        self.args, self.script, self.ckpt = args, script, None
+    def __init__(self, args, script, device):
+        self.args, self.script, self.device, self.ckpt = args, script, device, None
+        check_fits(args, device)  # a size the machine cannot hold, refused before anything is allocated or written
         if args.resume is None:
-            self.name, self.dir = make_run_folder(args)
+            self.name, self.dir, self.lock = folder.make_folder(
+                args.run_name, folder.default_name(args.env_id, args.exp_name, args.seed))
         else:
-            self.dir, self.name = args.resume, os.path.basename(os.path.normpath(args.resume))
-            self.ckpt = load_checkpoint(self.dir, args, script)
-            for instrument_csv in ("bias.csv", "familiarity.csv"):  # they append: drop what came after the checkpoint
-                keep_rows_through(f"{self.dir}/{instrument_csv}", self.ckpt["global_step"])
-        self.mujoco_warnings = mujoco_warnings_into(self.dir)  # not the console, not MUJOCO_LOG.TXT in the cwd
-        if args.track:
-            import wandb
+            self.dir = Path(args.resume)
+            self.name, self.lock = self.dir.name, folder.hold(self.dir)
+        self.video_folder = self.dir / folder.VIDEOS  # --capture-video's
+        self.closers = [self.lock.close]  # what __exit__ closes, last opened first: the lock last
+        try:
+            if args.resume is not None:
+                self.ckpt = load_checkpoint(self.dir, args, script)
+                for instrument_csv in (folder.BIAS, folder.FAMILIARITY):  # they append: drop what came after it
+                    folder.keep_rows_through(self.dir / instrument_csv, self.ckpt["global_step"])
+            self.closers.append(mujoco_warnings_into(self.dir).detach)  # not the console, nor MUJOCO_LOG.TXT
+            if args.track:
+                import wandb
 
-            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config=vars(args), name=self.name, monitor_gym=True, save_code=True)
+                wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                           config=vars(args), name=self.name, monitor_gym=True, save_code=True, dir=self.dir)
+        except BaseException:
+            self.__exit__()
+            raise
 
-    def start(self, components, obs, instruments, device):
+    def start(self, components, obs, instruments):
         """Restores the components from the checkpoint, if resuming, and opens the logs; returns the observation
         to act on. `components` are what a checkpoint saves and restores (each has state_dict/load_state_dict)."""
-        args = self.args
-        self.components, self.instruments, self.device = {**components, **instruments.components}, instruments, device
+        self.closers += [instruments.close, *(c.close for c in components.values() if isinstance(c, gym.Env))]
+        try:
+            return self.open_logs({**components, **instruments.components}, obs, instruments)
+        except BaseException:
+            self.__exit__()
+            raise
+
+    def open_logs(self, components, obs, instruments):
+        args, device, self.components = self.args, self.device, components
         self.nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read when logging
         self.latest, self.eval_rows, self.start_step, wall_time = {}, [], 0, 0.0
+        print(f"run folder: {self.dir}", flush=True)
+        script = sys.argv[0] if os.path.basename(sys.argv[0]) == f"{self.script}.py" else f"{self.script}.py"
+        Stop.folder = self.dir
+        Stop.resume = f"python {script} --resume {self.dir}" if args.checkpoint_frequency else None
         if self.ckpt is not None:
             self.start_step, loop = restore_training_state(self.ckpt, self.components, device)
             obs, self.eval_rows, self.nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
@@ -195,40 +162,48 @@ class Run:
             # a checkpoint of commit 38c59f2 or before (the scripts alone) kept only TD3's last actor loss
             self.latest = loop.get("latest", {} if loop.get("actor_loss") is None else
                                    {"losses/actor_loss": loop["actor_loss"]})
-            remove_if_present(f"{self.dir}/{FINAL}", f"{self.dir}/{CHECKPOINT}.tmp")
+            for stale in (folder.FINAL, f"{folder.CHECKPOINT}.tmp"):
+                (self.dir / stale).unlink(missing_ok=True)
             last_eval = self.eval_rows[-1] if self.eval_rows else None
             relog = {"eval/return_mean": last_eval[1]} if last_eval and last_eval[0] == self.start_step else {}
             relog.update(instruments.scalars_at(self.start_step))
             self.writer = resume_tensorboard(self.dir, self.start_step, relog)
+            self.closers.append(self.writer.close)
             print(resume_line(self.start_step, args.total_timesteps, args.eval_frequency), flush=True)
         else:
             self.writer = SummaryWriter(self.dir)
+            self.closers.append(self.writer.close)
             self.writer.add_text("hyperparameters",
                                  "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
-        versions = recorded_versions(self.dir, self.start_step if self.ckpt is not None else None)
-        write_json(f"{self.dir}/args.json", {"script": self.script, "args": asdict(replace(args, resume=None)),
-                                             "versions": versions})
-        self.evaluations = open_evaluations(self.dir, self.eval_rows)
+        folder.write_args(self.dir, self.script, asdict(replace(args, resume=None)),
+                          recorded_versions(self.dir, self.start_step if self.ckpt is not None else None))
+        self.evaluations = folder.CsvLog(self.dir / folder.EVALUATIONS, folder.EVALUATION_COLUMNS, self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,
                              total=args.total_timesteps, disable=not sys.stdout.isatty(), mininterval=1.0)
-        self.process_start = self.last_status = time.monotonic()
+        self.closers.append(self.progress.close)
+        self.last_status = time.monotonic()
+        self.phase_start = (self.start_step, self.last_status)  # the step and time the speed is measured from
         return obs
 
     def steps(self):
         """The global steps still to run. Without a terminal (a sweep's log, Slurm's output) the progress bar is
         off: a status line every STATUS_EVERY_S seconds instead."""
         for global_step in self.progress:
+            if global_step == self.args.learning_starts:  # the learning phase's speed, measured from here
+                self.phase_start = (global_step, time.monotonic())
             yield global_step
             if self.progress.disable and time.monotonic() - self.last_status >= STATUS_EVERY_S:
                 self.print_status(global_step + 1)
 
     def print_status(self, step):
         now = time.monotonic()
-        rate = (step - self.start_step) / max(now - self.process_start, 1e-9)
-        print(status_line(step, self.args.total_timesteps, rate, self.eval_rows[-1] if self.eval_rows else None),
-              flush=True)
+        rate = (step - self.phase_start[0]) / max(now - self.phase_start[1], 1e-9)
+        basis = ("learning phase" if step > self.args.learning_starts
+                 else "at the random phase's speed: learning steps are slower")
+        print(folder.status_line(step, self.args.total_timesteps, rate, basis,
+                                 self.eval_rows[-1] if self.eval_rows else None), flush=True)
         self.last_status = now
 
     def log_episode(self, global_step, episode):
@@ -278,43 +253,40 @@ class Run:
             self.print_status(step)
 
     def maybe_checkpoint(self, step, obs):
-        """Writes the checkpoint when one is due after `step` steps; after a SIGTERM, also stops the run."""
-        stopping = Sigterm.received  # read once: a SIGTERM landing after this is handled after the next step
+        """Writes the checkpoint when one is due after `step` steps; after a SIGTERM or Ctrl-C (Stop), also stops
+        the run."""
+        stopping = Stop.requested  # read once: a signal landing after this is handled after the next step
         if checkpoint_due(step, self.args, stopping):
             self.writer.flush()  # the logs up to the checkpoint are on disk before it is
             loop = {"obs": torch.as_tensor(obs), "evaluations": self.eval_rows, "nonfinite": self.nonfinite,
                     "latest": self.latest, "wall_time_s": time.time() - self.start_time}
-            save_checkpoint(f"{self.dir}/{CHECKPOINT}",
+            save_checkpoint(self.dir / folder.CHECKPOINT,
                             training_state(self.script, step, self.args, self.components, loop, self.device))
         if stopping:
-            raise Preempted(step, self.dir, checkpointed=self.args.checkpoint_frequency > 0)
+            raise Stopped(step, stopping, Stop.resume)
 
     def finish(self, model):
         """The paper's final score, the mean of the last 10 evaluations; `model` (state dicts) goes into
         --save-model's file. final.json, written last, marks the run done."""
         args = self.args
         self.check_finite(args.total_timesteps)
-        final_score = float(np.mean([row[1] for row in self.eval_rows[-10:]]))
+        final_score = folder.score(row[1] for row in self.eval_rows)
         self.writer.add_scalar("eval/final_score", final_score, args.total_timesteps)
         print(curve_line(self.eval_rows))
-        print(f"final score (mean of the last {min(10, len(self.eval_rows))} evaluations): {final_score:.2f}")
+        print(f"final score (mean of the last {len(self.eval_rows[-folder.SCORE_WINDOW:])} evaluations, "
+              f"{folder.score_steps(row[0] for row in self.eval_rows)}): {final_score:.2f}")
         if args.save_model:
-            model_path = f"{self.dir}/{args.exp_name}.cleanrl_model"
+            model_path = self.dir / folder.model_file(args.exp_name)
             saved = {"args": asdict(args), **to_device(model, "cpu")}  # loads on a machine without a GPU too
-            write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
+            folder.write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
             print(f"model saved to {model_path}")
-        write_json(f"{self.dir}/{FINAL}", {"final_score": final_score, "global_step": args.total_timesteps,
-                                           "wall_time_s": time.time() - self.start_time})
+        folder.write_final(self.dir, final_score, args.total_timesteps, time.time() - self.start_time)
         return final_score
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self.mujoco_warnings.detach()
-        self.progress.close()
-        self.instruments.close()
-        self.writer.close()
-        for component in self.components.values():
-            if isinstance(component, gym.Env):
-                component.close()
+        """Closes the logs, the instruments, the envs and the folder's lock, however the run ended."""
+        while self.closers:
+            self.closers.pop()()

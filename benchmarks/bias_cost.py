@@ -21,6 +21,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import aeq_td3  # noqa: E402
 from aeq_utils.bias import BIAS_HORIZON, RestoredStateBiasMeter  # noqa: E402
+from aeq_utils.run_folder import BIAS  # noqa: E402
 from aeq_utils.sim_state import sim_state_size  # noqa: E402
 from benchmarks.speed import ENV_ID, TD3Runner, interleaved, machine  # noqa: E402
 
@@ -59,7 +60,7 @@ def main(argv=None):
     rb = measured_buffer(args.prefill, args.seed, device)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        meter = RestoredStateBiasMeter(ENV_ID, args.states, 0.99, args.seed, f"{tmp}/bias.csv", horizon=args.horizon)
+        meter = RestoredStateBiasMeter(ENV_ID, args.states, 0.99, args.seed, f"{tmp}/{BIAS}", horizon=args.horizon)
         setup_s = time.perf_counter() - start
         runner.run(args.train_steps)  # warm-up
 

@@ -24,8 +24,9 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
-from aeq_utils.checkpoint import (CHECKPOINT, load_checkpoint, restore_training_state, save_checkpoint,  # noqa: E402
+from aeq_utils.checkpoint import (load_checkpoint, restore_training_state, save_checkpoint,  # noqa: E402
                                   training_state)
+from aeq_utils.run_folder import CHECKPOINT  # noqa: E402
 
 ENV_ID, STORED, EPISODE_STEPS = "HalfCheetah-v5", 1_000_000, 999
 

@@ -1,12 +1,13 @@
 """Scores runs the way the paper's tables do, beside the paper's numbers, and plots them as the paper lays out.
 
     python scripts/report.py RUNS_DIR [--out DIR] [--format markdown|csv] [--json FILE] [--include-unfinished]
+                                      [--strict]
 
 A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py and aeq_sac.py write both); the
 folders scripts/sweep.py moved aside (NAME.failed-N, NAME.mismatched-N) are none. A run's score is the mean of its
-last 10 evaluations; it is finished when it has final.json. A table cell holds the runs of one configuration (one
-script, env, exp_name, every flag the same but seed, run_name, resume and the flags a resume may change, except
-total_timesteps), each seed once: the mean ± sample sd (n - 1) of the scores, their IQM with its 95% percentile
+last 10 evaluations; it is finished when its final.json is at its budget. A table cell holds the runs of one
+configuration (one script, env, exp_name, every flag the same but seed, run_name, resume and the flags a resume may
+change, except total_timesteps), each seed once (a seed found twice is named and left out; --strict refuses): the mean ± sample sd (n - 1) of the scores, their IQM with its 95% percentile
 bootstrap interval from 5 seeds on (below: the seeds' range, so named). Unfinished runs are left out, and the
 cell says so (`(3 of 5 at 2M, 2 left out)`); --include-unfinished counts them. The table goes to stdout; --out
 DIR also writes DIR/results.md and a figure per table and figure of the paper the runs have (docs/reproducing.md
@@ -47,13 +48,17 @@ def main(argv=None):
                         help="also write the table's numbers, and each run's, as JSON")
     parser.add_argument("--include-unfinished", action="store_true",
                         help="count the runs without final.json (in progress or stopped) in the cells and plots")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse (exit 1) runs that repeat a seed of their configuration, instead of leaving "
+                             "them out of its row")
     args = parser.parse_args(argv)
     from aeq_repro.runs import group_runs, load_runs
     from aeq_repro.tables import csv_table, markdown_table, results_table
     from aeq_utils.errors import UsageError
 
     try:
-        groups = group_runs(load_runs(args.runs_dir, optional=args.out is not None), args.include_unfinished)
+        groups = group_runs(load_runs(args.runs_dir, optional=args.out is not None), args.include_unfinished,
+                            args.strict)
         cells = results_table(groups)
         if args.out is not None:
             for path in write_report(groups, cells, args.out):

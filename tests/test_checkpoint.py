@@ -313,7 +313,7 @@ def _env_that_does_not_replay(run_dir):
 # name: (how to change a copy of the finished reference run (None: no copy), extra flags, text in the error)
 REFUSALS = {
     "env-does-not-replay": (_env_that_does_not_replay, [], "Hopper-v5 did not replay to its saved state"),
-    "no-such-folder": (False, [], "no args.json"),
+    "no-such-folder": (False, [], "runs/reference: no such folder"),
     "no-checkpoint": (lambda d: (d / "checkpoint.pt").unlink(), [], "no checkpoint.pt"),
     "other-script-run": (_other_script_args, [], "aeq_other"),
     "other-script-checkpoint": (_other_script_checkpoint, [], "aeq_other"),

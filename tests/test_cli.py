@@ -39,11 +39,12 @@ def scalars(run_dir):
 
 
 def assert_clean_failure(proc, needle):
-    """The README's promise for bad input: one line on stderr, "error: ..." naming the problem, a non-zero exit."""
+    """The README's promise for bad input: a line on stderr per problem, "error: ..." naming it (the first one
+    `needle`; a value can break several checks at once), a non-zero exit."""
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0, out
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert lines and all(line.startswith("error: ") for line in lines) and needle in lines[0], proc.stderr
     assert "Traceback" not in out, out
 
 
@@ -91,7 +92,7 @@ def test_final_score_is_the_mean_of_the_last_10_evaluations(runs):
     import json
 
     proc, run_dir = runs["a"]
-    returns = [float(r[1]) for r in read_csv(run_dir / "evaluations.csv")[1]]
+    steps, returns = zip(*[(int(r[0]), float(r[1])) for r in read_csv(run_dir / "evaluations.csv")[1]])
     expected = np.mean(returns[-10:])  # the paper's score: the mean of the last 10 evaluations
     # the run tells the last 10 from the first 10 and from all of them
     assert len(returns) > 10
@@ -99,7 +100,9 @@ def test_final_score_is_the_mean_of_the_last_10_evaluations(runs):
     final = json.loads((run_dir / "final.json").read_text())
     assert final["final_score"] == pytest.approx(expected, rel=F64_TOL)
     lines = [line for line in proc.stdout.splitlines() if "final score" in line]
-    assert lines == [f"final score (mean of the last 10 evaluations): {expected:.2f}"], proc.stdout
+    # and says which evaluations it averages
+    assert lines == [f"final score (mean of the last 10 evaluations, steps {steps[-10]} to {steps[-1]}): "
+                     f"{expected:.2f}"], proc.stdout
     [(step, logged)] = scalars(run_dir)["eval/final_score"]
     assert step == final["global_step"] and logged == pytest.approx(expected, rel=EPS32)  # TensorBoard keeps float32
 
@@ -208,8 +211,8 @@ def test_capture_video_writes_videos(script_name, script_args, run_script, find_
     short = ["--total-timesteps", "60", "--learning-starts", "50", "--eval-frequency", "60"]
     proc = run_script(script_name, script_args + ["--capture-video", *short], tmp_path)
     assert proc.returncode == 0, proc.stderr
-    run_name = find_run_dir(tmp_path).name
-    assert list((tmp_path / "videos" / run_name).glob("*.mp4")), proc.stderr
+    assert list((find_run_dir(tmp_path) / "videos").glob("*.mp4")), proc.stderr  # inside the run's own folder
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
 
 
 # ------------------------------------------------------------------------------- bad input

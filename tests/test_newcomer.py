@@ -14,7 +14,8 @@ import pytest
 
 import aeq_td3
 from aeq_utils.cli import parse_flags
-from aeq_utils.mujoco_warnings import LOG, mujoco_warnings_held
+from aeq_utils.mujoco_warnings import mujoco_warnings_held
+from aeq_utils.run_folder import MUJOCO_WARNINGS
 from conftest import ROOT, _find_run_dir, main_in_process, subprocess_env, tiny_args_for
 
 # HalfCheetah-v5's XML sets the deprecated `settotalmass`: MuJoCo warns each time an env is made of it
@@ -49,7 +50,7 @@ def test_a_half_cheetah_run_writes_only_its_run_folder_and_prints_no_library_war
     assert "warning" not in (out + err).lower(), out + err
     assert out.splitlines()[-1].startswith("final score"), out
     # the warning is kept, once, in the run's own folder
-    warnings = (_find_run_dir(tmp_path) / LOG).read_text().splitlines()
+    warnings = (_find_run_dir(tmp_path) / MUJOCO_WARNINGS).read_text().splitlines()
     assert len(warnings) == 1 and "settotalmass" in warnings[0], warnings
 
 
@@ -75,13 +76,14 @@ def test_a_resume_says_its_step_and_when_it_adds_no_evaluation(tmp_path, monkeyp
     short = main_in_process(aeq_td3, [*args, "--resume", "runs/r", "--total-timesteps", "250"], tmp_path, monkeypatch,
                             capsys)
     assert short.returncode == 0, short.stderr
+    assert short.stdout.splitlines()[0] == "run folder: runs/r"  # where it is, first
     assert ("resumed from step 200 (of 250): the 50 steps left add no evaluation (one every 100 steps)"
-            in short.stdout.splitlines()[0]), short.stdout
+            in short.stdout.splitlines()[1]), short.stdout
     # 250 -> 300 reaches the evaluation at 300
     longer = main_in_process(aeq_td3, [*args, "--resume", "runs/r", "--total-timesteps", "300"], tmp_path, monkeypatch,
                              capsys)
     assert longer.returncode == 0, longer.stderr
-    assert longer.stdout.splitlines()[0] == "resumed from step 250 (of 300)", longer.stdout
+    assert longer.stdout.splitlines()[1] == "resumed from step 250 (of 300)", longer.stdout
 
 
 def readme_commands():
@@ -94,7 +96,9 @@ def readme_commands():
     return found
 
 
-SHORT_FLAGS = ("total_timesteps", "learning_starts", "eval_frequency")
+# what the README names as making each script's run short
+SHORT_FLAGS = {"aeq_td3": ("total_timesteps", "learning_starts", "eval_frequency"),
+               "aeq_sac": ("total_timesteps", "learning_starts", "eval_frequency", "utd_ratio")}
 
 
 def test_the_readmes_short_command_is_short_and_its_flags_are_valid():
@@ -105,18 +109,19 @@ def test_the_readmes_short_command_is_short_and_its_flags_are_valid():
         args = parse_flags(algo.Args, argv)  # exits 2 on a flag the script no longer has
         with mujoco_warnings_held():  # check_args makes the env: its warnings, not into the console
             algo.check_args(args)  # raises UsageError on values it refuses
-    # the quick start's short try: the three flags the README names as what makes a run short, each below its
-    # default, within a few minutes' budget, with enough evaluations after learning starts to show a curve
-    short = [(script, argv) for script, argv in commands if "--total-timesteps" in argv]
-    assert short, "the README shows no short command"
-    defaults = {f.name: f.default for f in fields(aeq_td3.Args)}
-    for script, argv in short:
-        args = parse_flags(importlib.import_module(script).Args, argv)
-        assert all(getattr(args, name) < defaults[name] for name in SHORT_FLAGS), argv
+    # the short tries, one per script: the flags the README names as what makes that script's run short, each
+    # below the script's default, within a few minutes' budget, with enough evaluations after learning starts to
+    # show a curve
+    short = {script: argv for script, argv in commands if "--total-timesteps" in argv}
+    assert set(short) == {"aeq_td3", "aeq_sac"}, "the README shows no short command for a script"
+    readme = (ROOT / "README.md").read_text()
+    for script, argv in short.items():
+        algo = importlib.import_module(script)
+        args, defaults = parse_flags(algo.Args, argv), {f.name: f.default for f in fields(algo.Args)}
+        assert all(getattr(args, name) < defaults[name] for name in SHORT_FLAGS[script]), argv
         assert args.total_timesteps <= 30_000
         assert (args.total_timesteps - args.learning_starts) // args.eval_frequency >= 10
-    readme = (ROOT / "README.md").read_text()
-    assert all(f"`--{name.replace('_', '-')}`" in readme for name in SHORT_FLAGS)
+        assert all(f"`--{name.replace('_', '-')}`" in readme for name in SHORT_FLAGS[script])
 
 
 def test_the_docs_loading_snippet_loads_a_sweeps_model_from_another_folder(tmp_path, monkeypatch, capsys):

@@ -8,6 +8,7 @@ import csv
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -128,16 +129,33 @@ def test_flags_that_do_not_change_the_learning_share_a_cell(tmp_path, capsys):
     assert "total_timesteps" not in report_runs.NOT_CONFIGURATION
 
 
-def test_a_seed_twice_in_one_configuration_is_refused(tmp_path, capsys):
+def test_a_seed_twice_in_one_configuration_is_left_out_of_its_row_and_the_rest_reported(tmp_path, capsys):
+    """The short try run twice: the two are named in one line and kept out of their row; every other row is
+    printed, exit 0. --strict refuses instead (scripted use)."""
     runs = tmp_path / "runs"
     first = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0] * 3)
     copy = write_run(runs, "backup/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3)
+    write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [20.0] * 3, seed=2)  # the row keeps its other seed
     write_run(runs, "other/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3, total_timesteps=30_000)  # another config
+    out, err = run_report(capsys, runs)
+    twice = [line for line in err.splitlines() if "seed 1 of one configuration" in line]
+    assert twice == [f"warning: {first} and {copy} are all seed 1 of one configuration (HalfCheetah-v5, AEQ-TD3): a "
+                     "cell counts each seed once, so the row leaves them all out (move all but one elsewhere; "
+                     "--strict refuses)"]
+    assert "| HalfCheetah-v5 | AEQ-TD3 [total_timesteps=15000] | 1 | 15000 | 20.0 " in out, out  # seed 2 alone
+    assert "| HalfCheetah-v5 | AEQ-TD3 [total_timesteps=30000] | 1 | 15000 | 12.0 " in out, out
     with pytest.raises(SystemExit) as e:
-        report.main([str(runs)])
-    assert e.value.code == (f"error: {first} and {copy} are both seed 1 of one configuration (HalfCheetah-v5, "
-                            "AEQ-TD3): a cell counts each seed once; move one of them out of the folder reported")
+        report.main([str(runs), "--strict"])
+    assert e.value.code == (f"error: {first} and {copy} are all seed 1 of one configuration (HalfCheetah-v5, "
+                            "AEQ-TD3): a cell counts each seed once; move all but one of them out of the folder "
+                            "reported")
     assert capsys.readouterr().out == ""
+    for seed_2 in runs.glob("HalfCheetah-v5__AEQ-TD3__2"):
+        shutil.rmtree(seed_2)
+    shutil.rmtree(runs / "other")
+    with pytest.raises(SystemExit) as e:  # nothing left to report
+        report.main([str(runs)])
+    assert e.value.code == "error: nothing to report: every run is a same-seed duplicate"
 
 
 def test_unfinished_runs_are_left_out_and_the_cell_says_so(tmp_path, capsys):

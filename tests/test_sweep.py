@@ -20,7 +20,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from aeq_repro import cli, grid as grid_module, jobs, ledger, live, plan
+from aeq_repro import cli, execute, grid as grid_module, jobs, ledger, live, plan
+from aeq_repro.ledger import Outcome
+from aeq_utils import run_folder
 from aeq_utils.errors import EXIT_DISK_FULL, EXIT_REQUEUE
 from aeq_utils.run_flags import FREE_ON_RESUME
 from tests.conftest import ROOT, TINY_ARGS, subprocess_env, with_default_sigint
@@ -200,10 +202,10 @@ def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible
     args = SimpleNamespace(executor="local", jobs=1)
     ledger.LOGS.mkdir(parents=True)
     show = [sys.executable, "-c", "import os; print('seen:', os.environ.get('CUDA_VISIBLE_DEVICES'))"]
-    job = jobs.RunJob(grid_module.Run("x", "TD3", 1), show, tmp_path, ledger.LOGS / "x.log", jobs.job_env(args),
+    job = jobs.RunJob(grid_module.GridRun("x", "TD3", 1), show, tmp_path, ledger.LOGS / "x.log", jobs.job_env(args),
                       plan.script_module("aeq_td3.py").Args())
-    with pytest.raises(Exception, match="crashed, exit 0"):  # the command is no training script: no final.json
-        jobs.make_executor(args).submit(job).result()
+    attempt = jobs.make_executor(args).submit(job).result()
+    assert attempt.outcome is Outcome.CRASHED and attempt.exit == 0  # no training script: no final.json
     assert f"seen: {visible}" in (ledger.LOGS / "x.log").read_text()
 
 
@@ -405,32 +407,85 @@ def test_a_folder_without_args_json_is_no_run_to_trust(tmp_path, monkeypatch):
     assert str(entry.state) == "mismatched" and "no args.json" in entry.note
 
 
+def test_the_sweep_and_the_report_judge_a_folder_finished_alike(tmp_path, monkeypatch):
+    """One rule (run_folder.finished): final.json at the budget in args.json. The sweep's done is the report's
+    counted, for each way a folder can end."""
+    from aeq_repro.runs import read_run
+
+    monkeypatch.chdir(tmp_path)
+    folder = write_folder(TD3_ARGS, checkpoint=2_000_000)
+    final = folder / "final.json"
+    cases = {"final.json at the budget": json.dumps({"final_score": 1.0, "global_step": 2_000_000, "wall_time_s": 1}),
+             "final.json short of the budget": json.dumps({"final_score": 1.0, "global_step": 1000, "wall_time_s": 1}),
+             "final.json unreadable": "{cut short", "no final.json": None}
+    judged = {}
+    for case, text in cases.items():
+        final.unlink(missing_ok=True)
+        if text is not None:
+            final.write_text(text)
+        judged[case] = (plan_of(TD3_ARGS)[NAME].state is plan.State.DONE, read_run(folder, False).finished)
+    assert judged == {"final.json at the budget": (True, True), "final.json short of the budget": (False, False),
+                      "final.json unreadable": (False, False), "no final.json": (False, False)}
+
+
+def test_a_sweeps_job_beside_a_hand_started_resume_of_its_run_leaves_it_alone(tmp_path, monkeypatch, capsys):
+    """A resume started by hand holds the run's folder (stopped with SIGSTOP, it holds it all the same): the
+    sweep's job finds it busy, runs nothing, records "busy", which counts toward no failure streak, and the
+    sweep exits 75 (rerun it later). The first sweep's own run shows that a job hands its lock to its script."""
+    monkeypatch.chdir(tmp_path)
+    first = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA]
+    code, out, err = sweep_main(first, capsys)
+    assert code == 0 and "1 done now" in out, out + err  # the job's script took over the job's lock
+    by_hand = subprocess.Popen([sys.executable, str(ROOT / "aeq_td3.py"), "--resume", f"runs/{NAME}",
+                                "--total-timesteps", "400"], cwd=tmp_path, env=subprocess_env(),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lock = tmp_path / "runs" / f"{NAME}.lock"
+    wait_until(lambda: lock.read_text().startswith(f"pid {by_hand.pid} "), "lock taken by the resume", proc=by_hand)
+    by_hand.send_signal(signal.SIGSTOP)
+    try:
+        code, out, err = sweep_main([*first, "--total-timesteps", "400"], capsys)
+    finally:
+        by_hand.send_signal(signal.SIGCONT)
+    assert code == EXIT_REQUEUE, out + err
+    assert f"busy     {NAME}  not run: runs/{NAME} is being written by pid {by_hand.pid} on " in out, out
+    assert "0 failed, 0 diverged, 0 out of disk space, 1 busy" in out
+    history, open_ = ledger.read(NAME)
+    assert not open_ and history[-1]["kind"] is Outcome.BUSY and ledger.failure_streak(history) == 0
+    assert by_hand.communicate(timeout=240) and by_hand.returncode == 0
+    assert str(plan_of([*first, "--total-timesteps", "400"])[NAME].state) == "done"  # the resume finished it
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # the failure policy
 
 
-@pytest.mark.parametrize("code, message, kind", [
-    (0, "final score (mean of the last 2 evaluations): 3.00", "done"),
-    (0, "no final.json", "crashed"),
-    (65, "error: training diverged by step 150: a critic or actor loss is NaN or inf", "diverged"),
-    (1, "error: training diverged by step 150: a critic or actor loss is NaN or inf", "diverged"),  # before exit 65
-    (74, "error: cannot write runs/x/checkpoint.pt: no space left on device", "disk full"),
-    (1, "OSError: [Errno 28] No space left on device", "disk full"),  # before exit 74: a traceback
-    (75, "preempted (SIGTERM) after step 300: checkpoint written", "stopped"),
-    (143, "terminated (SIGTERM) after step 30, no checkpoint", "terminated"),
-    (130, "interrupted: the logs and evaluations.csv written so far are kept", "interrupted"),
-    (-9, "killed by SIGKILL", "killed"),
-    (1, "error: --seed must lie in [0, 4294967195], got -1", "refused"),
-    (1, "RuntimeError: CUDA error: an illegal memory access was encountered", "crashed"),
+@pytest.mark.parametrize("code, message, finished, stopped, outcome", [
+    (0, "final score (mean of the last 2 evaluations, steps 100 to 200): 3.00", True, False, Outcome.DONE),
+    (0, "evaluation return: first ...", False, False, Outcome.CRASHED),  # exit 0 but no final.json at its budget
+    (65, "error: training diverged by step 150: a critic or actor loss is NaN or inf", False, False,
+     Outcome.DIVERGED),
+    (73, "error: runs/x is being written by pid 12 on h (it holds runs/x.lock): ...", False, False, Outcome.BUSY),
+    (74, "error: cannot write runs/x/checkpoint.pt: no space left on device", False, False, Outcome.DISK_FULL),
+    (75, "preempted (SIGTERM) after step 300: checkpoint written; continue with: ...", False, False, Outcome.STOPPED),
+    (75, "preempted (SIGTERM) after step 300: checkpoint written; continue with: ...", False, True, Outcome.STOPPED),
+    (143, "terminated (SIGTERM) after step 30, no checkpoint", False, False, Outcome.TERMINATED),
+    (143, "terminated (SIGTERM) after step 30, no checkpoint", False, True, Outcome.INTERRUPTED),  # the sweep's stop
+    (130, "interrupted (Ctrl-C) after step 300: checkpoint written; continue with: ...", False, False,
+     Outcome.INTERRUPTED),
+    (-9, "killed by SIGKILL", False, False, Outcome.KILLED),
+    (-9, "killed by SIGKILL", False, True, Outcome.INTERRUPTED),
+    (1, "error: --seed must lie in [0, 4294967195], got -1", False, False, Outcome.REFUSED),
+    (1, "RuntimeError: CUDA error: an illegal memory access was encountered", False, False, Outcome.CRASHED),
 ])
-def test_each_exit_of_a_script_is_classified(code, message, kind):
-    assert ledger.classify(code, message, finished=message.startswith("final score")) == kind
+def test_each_exit_of_a_script_has_one_outcome(code, message, finished, stopped, outcome):
+    """By the exit code alone, and exit 1 by whether the script's last line is one of its error lines."""
+    assert ledger.outcome(code, message, finished, stopped) is outcome
 
 
 def write_history(name, *entries, open_attempt=None):
     ledger.path(name).unlink(missing_ok=True)
     for kind, start, end in entries:
-        ledger.end(name, ledger.begin(name, "resume", start, "job"), kind, 1, end, f"error: {kind} here")
+        ledger.end(name, ledger.begin(name, "resume", start, "job"), Outcome(kind), 1, end, f"error: {kind} here")
     if open_attempt is not None:
         ledger.begin(name, "resume", open_attempt["start_step"], "job")
 
@@ -478,7 +533,7 @@ def test_an_attempt_that_never_reported_counts_as_a_failure(tmp_path, monkeypatc
     assert ledger.read(NAME)[1]  # a dry run writes nothing: still open
     plan_of(TD3_ARGS, dry_run=False)
     history, open_ = ledger.read(NAME)
-    assert not open_ and history[-1]["kind"] == "lost"
+    assert not open_ and history[-1]["kind"] is Outcome.LOST
 
 
 @pytest.mark.slow
@@ -489,21 +544,23 @@ def test_a_diverged_run_is_not_retried_by_later_sweeps(tmp_path, monkeypatch, ca
     args = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA, "--learning-rate", "1e30"]
     code, out, err = sweep_main(args, capsys)
     assert code == 1, out + err
-    assert "diverged Hopper-v5__TD3__1  diverged at step 100: later sweeps leave it alone" in out
+    assert ("diverged Hopper-v5__TD3__1  diverged (exit 65): error: training diverged by step 100: a critic or actor "
+            "loss is NaN or inf") in out and "later sweeps leave it alone (--rerun-failed)" in out
     assert "1 diverged, 0 out of disk space" in out
     assert (tmp_path / "runs" / "Hopper-v5__TD3__1" / "checkpoint.pt").exists()  # resumable, but not resumed
 
     code, again, err = sweep_main(args, capsys)
     assert code == 0, again + err
-    assert ("left alone: Hopper-v5__TD3__1 (diverged: diverged at step 100; left alone (--rerun-failed starts it "
-            "again from step 0))") in again
+    assert ("left alone: Hopper-v5__TD3__1 (diverged: diverged (exit 65): error: training diverged by step 100"
+            in again) and "; left alone (--rerun-failed starts it again from step 0))" in again
     assert "0 done now" in again and "1 diverged before" in again
     log = (tmp_path / "runs" / "sweep" / "Hopper-v5__TD3__1.log").read_text()
     assert log.count("=== exit") == 1  # started once
 
     entry = plan_of([*TINY_SWEEP, "--seeds", "1", "--rerun-failed", "--", *TINY_EXTRA, "--learning-rate", "1e30"])
-    assert entry["Hopper-v5__TD3__1"].note == ("--rerun-failed after it diverged at step 100, moving "
-                                               "runs/Hopper-v5__TD3__1 to runs/Hopper-v5__TD3__1.failed-1")
+    note = entry["Hopper-v5__TD3__1"].note
+    assert note.startswith("--rerun-failed after it diverged (exit 65): error: training diverged by step 100")
+    assert note.endswith(", moving runs/Hopper-v5__TD3__1 to runs/Hopper-v5__TD3__1.failed-1")
 
 
 def test_a_full_disk_stops_the_launches_of_that_call(tmp_path, monkeypatch, capsys):
@@ -517,9 +574,9 @@ def test_a_full_disk_stops_the_launches_of_that_call(tmp_path, monkeypatch, caps
     code, out, err = sweep_main([*TINY_SWEEP, "--seeds", "1", "2", "3"], capsys)
     assert code == EXIT_DISK_FULL, out + err
     assert "disk full (error: cannot write checkpoint.pt: no space left on device): not starting the 2 remaining" in out
-    assert "0 failed, 0 diverged, 1 out of disk space, 2 stopped or not started" in out
+    assert "0 failed, 0 diverged, 1 out of disk space, 0 busy, 2 stopped or not started" in out
     assert [p.name for p in ledger.LOGS.glob("*.log")] == ["Hopper-v5__TD3__1.log"]
-    assert ledger.read("Hopper-v5__TD3__1")[0][-1]["kind"] == "disk full"
+    assert ledger.read("Hopper-v5__TD3__1")[0][-1]["kind"] is Outcome.DISK_FULL
     assert str(plan_of([*TINY_SWEEP, "--seeds", "1"])["Hopper-v5__TD3__1"].state) == "new"  # retried by the next call
 
 
@@ -550,7 +607,7 @@ def test_the_sweep_prints_every_running_runs_status(tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     ledger.LOGS.mkdir(parents=True)
     (ledger.LOGS / "a.log").write_text(STATUS + "\n")
-    progress = cli.Progress(2, status_every=3600)
+    progress = execute.Progress(2, status_every=3600)
     progress.status(["a", "b"])  # not due yet
     assert capsys.readouterr().out == ""
     progress.status(["a", "b"], force=True)
@@ -583,7 +640,7 @@ def test_a_rerun_skips_done_runs_extends_finished_ones_and_reruns_failed_ones(tm
     score = read_final(runs / "Hopper-v5__TD3__1")["final_score"]
     assert f"done     Hopper-v5__TD3__1  final score {score:.1f}  wall " in out
     log = (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
-    assert "fresh, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
+    assert "new, OMP_NUM_THREADS=1" in log  # the 2 cores split between --jobs 2
     for seed in (1, 2):  # the sweep's records are in runs/sweep, never in the run folders
         assert {p.name for p in (runs / f"Hopper-v5__TD3__{seed}").iterdir() if "tfevents" not in p.name} \
             == SCRIPT_FILES
@@ -640,7 +697,7 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     assert f"=== exit {EXIT_REQUEUE}" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
     monkeypatch.chdir(tmp_path)  # the record's path is relative, as the sweep's
     history, open_ = ledger.read("Hopper-v5__TD3__1")
-    assert not open_ and history[-1]["kind"] == "stopped" and history[-1]["end_step"] > 0
+    assert not open_ and history[-1]["kind"] is Outcome.STOPPED and history[-1]["end_step"] > 0
 
     import torch
     step = torch.load(runs / "Hopper-v5__TD3__1" / "checkpoint.pt", weights_only=True)["global_step"]
@@ -864,8 +921,10 @@ def test_a_value_the_script_refuses_stops_the_sweep_before_any_run(tmp_path, mon
                                                                     message):
     monkeypatch.chdir(tmp_path)
     code, out, err = sweep_main([*TD3_ARGS, *["--dry-run"] * dry_run, "--", *extra], capsys)
-    assert code == 2 and err.startswith("error: aeq_td3.py refuses the planned run Hopper-v5__TD3__1: "), err
-    assert message in err and len(err.strip().splitlines()) == 1 and out == ""
+    lines = err.strip().splitlines()  # a line per problem the script finds
+    assert code == 2 and all(line.startswith("error: aeq_td3.py refuses the planned run Hopper-v5__TD3__1: ")
+                             for line in lines), err
+    assert message in lines[0] and out == ""
     assert not (tmp_path / "runs").exists()
 
 
@@ -902,7 +961,7 @@ def test_a_filesystem_without_file_locks_stops_the_sweep_in_one_line(tmp_path, m
     def no_locks(f, operation):
         raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
 
-    monkeypatch.setattr(live.fcntl, "flock", no_locks)
+    monkeypatch.setattr(run_folder.fcntl, "flock", no_locks)
     code, out, err = sweep_main([*TD3_ARGS, "--", *TINY_EXTRA[2:]], capsys)
     assert code == 1 and err.startswith(f"error: cannot lock runs/sweep/{NAME}.lock (Function not implemented)")
     assert len(err.strip().splitlines()) == 1 and out == "" and not (ledger.RUNS / NAME).exists()
@@ -951,10 +1010,10 @@ def test_a_stop_before_the_script_started_is_not_missed(tmp_path, monkeypatch):
     ledger.LOGS.mkdir(parents=True)
     started = tmp_path / "started"
     command = [sys.executable, "-c", f"open({str(started)!r}, 'w')"]
-    job = jobs.RunJob(grid_module.Run("Hopper-v5", "TD3", 1), command, tmp_path, ledger.LOGS / f"{NAME}.log", {},
+    job = jobs.RunJob(grid_module.GridRun("Hopper-v5", "TD3", 1), command, tmp_path, ledger.LOGS / f"{NAME}.log", {},
                       plan.script_module("aeq_td3.py").Args())
     jobs.stop_local([NAME])  # before the job's pid file exists
-    assert job()["status"] == "stopped"
+    assert job().outcome is Outcome.STOPPED
     assert not started.exists() and not (ledger.RUNS / NAME).exists()
 
 
@@ -969,6 +1028,7 @@ def test_a_local_run_on_another_host_is_live_while_its_heartbeat_is(tmp_path, mo
     (ledger.LOGS / f"{NAME}.alive").touch()
     code, out, _ = sweep_main([*TD3_ARGS, "--dry-run"], capsys)
     assert f"# running: {NAME}: in a sweep on another-host (pid 4242" in out, out
+    assert not (ledger.LOGS / ".now").exists()  # a dry run writes nothing, not even to read the filesystem's clock
     stale = time.time() - 2 * live.STALE_S
     os.utime(ledger.LOGS / f"{NAME}.alive", (stale, stale))
     code, out, _ = sweep_main([*TD3_ARGS, "--dry-run"], capsys)
@@ -979,3 +1039,4 @@ def test_the_help_says_the_budget_goes_after_the_double_dash(capsys):
     code, out, _ = sweep_main(["--help"], capsys)
     assert code == 0 and "The budget and the scripts' other flags go after --, to every run" in " ".join(out.split())
     assert "--slurm.timeout-min" in out and "AEQ-TD3-bb0.5-bs0.7" in out  # Hydra's names; the rows
+    assert "--wait, --no-wait" in out and "--no-no-wait" not in out
