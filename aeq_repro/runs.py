@@ -117,15 +117,6 @@ def read_scalars(folder, tags):
         return {}
 
 
-def is_finished(folder, total_timesteps):
-    """run_folder.finished, an unreadable final.json warned about and taken as unfinished."""
-    try:
-        return run_folder.finished(folder, total_timesteps)
-    except RunFileError as e:
-        warn(f"{folder}: {e}: taken as unfinished")
-        return False
-
-
 def run_folders(runs_dir):
     """RUNS_DIR itself and every folder below it with args.json; folders with evaluations.csv or TensorBoard
     events but no args.json are no runs (warned), nor are the earlier attempts scripts/sweep.py moved aside
@@ -160,9 +151,14 @@ def read_run(folder, optional):
         warn(f"{folder}: {EVALUATIONS + ' unusable' if evaluations is None else 'no evaluations yet'}: skipped")
         return None
     total = args.get("total_timesteps")
+    try:
+        finished = run_folder.finished(folder, total)  # the sweep's done, by the same rule
+    except RunFileError as e:
+        warn(f"{folder}: {e}: taken as unfinished")
+        finished = False
     config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.get("script")}
     run = RunResult(folder, env_id, exp_name, seed, total, config, evaluations["global_step"],
-                    evaluations["return_mean"], is_finished(folder, total), versions=saved.get("versions"))
+                    evaluations["return_mean"], finished, versions=saved.get("versions"))
     if optional:
         tables = {name: read_csv(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
                   if (folder / file).exists()}

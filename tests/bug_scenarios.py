@@ -137,27 +137,30 @@ class Checkout:
         return env, record, ["--executor", "slurm", self.partition, "gpu", "--no-wait"]
 
 
-def refused_in_one_line(co, extra, dry_run=True):
-    """'' when the sweep of one run with these extra flags stops with one line on stderr and launches nothing."""
+def refused_in_error_lines(co, extra, dry_run=True):
+    """'' when the sweep of one run with these extra flags stops with a line `error: ...` on stderr per problem
+    (since issue 27 every problem of the command at once; one line before) and launches nothing."""
     cwd = co.folder()
     code, out, err = co.sweep_run([*GRID, "--seeds", "1", *["--dry-run"] * dry_run, "--", *extra], cwd)
     wrong = []
     if code in (0, None):
         wrong.append(f"exit {code}" + (f", stdout {lines(out)[0]!r}..." if lines(out) else ""))
-    if len(lines(err)) != 1:
-        wrong.append(f"{len(lines(err))} lines on stderr" + (f" {short(err, 60)!r}" if lines(err) else ""))
+    if not lines(err) or not all(line.startswith("error: ") for line in lines(err)):
+        wrong.append(f"{len(lines(err))} lines on stderr, not each an error line"
+                     + (f" {short(err, 60)!r}" if lines(err) else ""))
     if (cwd / "runs" / "sweep" / f"{NAME}.log").exists():
         wrong.append(f"the run was launched (runs/sweep/{NAME}.log)")
     return f"-- {' '.join(extra)}{'' if dry_run else ' (for real)'}: {', '.join(wrong)}" if wrong else ""
 
 
 def bug_1(co):
-    return [refused_in_one_line(co, extra) for extra in (["--num_q", "3"], ["--run_name", "X"], ["--exp_name", "X"])]
+    return [refused_in_error_lines(co, extra) for extra in (["--num_q", "3"], ["--run_name", "X"], ["--exp_name", "X"])]
 
 
 def bug_2(co):
-    return [refused_in_one_line(co, ["--total-timesteps", "1000"]), refused_in_one_line(co, ["--eval-frequency", "0"]),
-            refused_in_one_line(co, ["--eval-frequency", "0"], dry_run=False)]
+    return [refused_in_error_lines(co, ["--total-timesteps", "1000"]),
+            refused_in_error_lines(co, ["--eval-frequency", "0"]),
+            refused_in_error_lines(co, ["--eval-frequency", "0"], dry_run=False)]
 
 
 def bug_3(co):

@@ -48,7 +48,8 @@ def test_a_half_cheetah_run_writes_only_its_run_folder_and_prints_no_library_war
     assert code == 0, err
     assert [p.name for p in tmp_path.iterdir()] == ["runs"]  # no MUJOCO_LOG.TXT in the working folder
     assert "warning" not in (out + err).lower(), out + err
-    assert out.splitlines()[-1].startswith("final score"), out
+    assert out.splitlines()[0] == f"run folder: runs/{_find_run_dir(tmp_path).name}", out  # where it is, once
+    assert out.count("run folder: ") == 1 and out.splitlines()[-1].startswith("final score"), out
     # the warning is kept, once, in the run's own folder
     warnings = (_find_run_dir(tmp_path) / MUJOCO_WARNINGS).read_text().splitlines()
     assert len(warnings) == 1 and "settotalmass" in warnings[0], warnings
