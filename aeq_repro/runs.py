@@ -46,9 +46,7 @@ class RunResult:
 
     @property
     def libraries(self):
-        """The numeric libraries' versions the run used (several where a resume changed them); () unrecorded."""
-        return tuple(sorted({", ".join(f"{k} {v}" for k, v in sorted(entry.items())
-                                       if k not in ("from_step", "commit")) for entry in self.versions or []}))
+        return run_folder.libraries(self.versions)
 
     @property
     def score(self):

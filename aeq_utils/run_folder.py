@@ -8,6 +8,7 @@ import csv
 import datetime
 import errno
 import fcntl
+import importlib.metadata
 import io
 import itertools
 import json
@@ -15,6 +16,8 @@ import os
 import re
 import shutil
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +33,7 @@ EVALUATION_COLUMNS = ("global_step", "return_mean", "return_std", "length_mean")
 SCORE_WINDOW = 10  # the paper's score: the mean of a run's last 10 evaluations
 MOVED_ASIDE = ("failed", "mismatched")  # scripts/sweep.py keeps an earlier attempt as runs/NAME.{kind}-N
 NO_SPACE = (errno.ENOSPC, errno.EDQUOT)  # the errnos of a full disk or quota
+NUMERIC_LIBRARIES = ("torch", "gymnasium", "mujoco", "numpy")  # what computes a run's numbers (pinned)
 LOCK_FD = "AEQ_RUN_LOCK_FD"  # a sweep's job hands its lock on the folder to the script it starts by this variable
 STATUS, ERROR = "[status] ", "error: "  # the starts of the lines a script prints for other programs
 
@@ -124,6 +128,52 @@ def read_args(run_dir):
     if not isinstance(saved.get("args"), dict):
         raise RunFileError(f"its {ARGS} holds no flags")
     return saved
+
+
+def code_versions():
+    """The versions of what computed a run: the numeric libraries, and the git commit of this code (with
+    "-dirty" where files differ from it; None outside a git checkout). A same-seed rerun needs the same ones."""
+    versions = {}
+    for name in NUMERIC_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        commit = subprocess.run(["git", "-C", repo, "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                                text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", repo, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+        ok = commit.returncode == 0 and dirty.returncode == 0
+        versions["commit"] = commit.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if ok else None
+    except (OSError, subprocess.TimeoutExpired):
+        versions["commit"] = None
+    return versions
+
+
+def recorded_versions(run_dir, resumed_at=None):
+    """args.json's "versions": [{"from_step": 0, ...}, ...], one entry more when a resume (at step resumed_at)
+    runs under other versions (warned: the steps after it are not those the first versions give)."""
+    history = []
+    if resumed_at is not None:  # its args.json was read and checked by cli.resume_args
+        history = read_args(run_dir).get("versions", [])  # none in a run made before versions were recorded
+    now = code_versions()
+    if history:
+        before = {k: v for k, v in history[-1].items() if k != "from_step"}
+        changed = [f"{k} {before.get(k)} -> {now[k]}" for k in NUMERIC_LIBRARIES if before.get(k) != now[k]]
+        if changed:
+            print(f"warning: resumed at step {resumed_at} under other versions ({', '.join(changed)}): the steps "
+                  "from here on are not the ones the run would have taken", file=sys.stderr)
+        if before == now:
+            return history
+    return [*history, {"from_step": resumed_at or 0, **now}]
+
+
+def libraries(versions):
+    """The numeric libraries' versions of a run's "versions" (several where a resume changed them); () unrecorded."""
+    return tuple(sorted({", ".join(f"{k} {v}" for k, v in sorted(entry.items()) if k not in ("from_step", "commit"))
+                         for entry in versions or []}))
 
 
 def write_final(run_dir, final_score, global_step, wall_time_s):

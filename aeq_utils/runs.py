@@ -1,12 +1,11 @@
-"""A training run's folder and what it writes: TensorBoard, evaluations.csv, args.json, final.json, the checkpoint.
+"""The scripts' `Run`: their run folder made (or the --resume one taken) and held, and what a run writes into it
+(TensorBoard, evaluations.csv, args.json, final.json, the checkpoint) through aeq_utils/run_folder.py.
 
 The scripts' train() makes a `Run`, hands it the components a checkpoint saves (`start`), then calls one method
 per piece of the loop: `log_episode`, `record` (a step's update statistics), `log_training`, `evaluation_due` /
 `log_evaluation`, `maybe_checkpoint`, and `finish`.
 """
-import importlib.metadata
 import os
-import subprocess
 import sys
 import time
 from dataclasses import asdict, replace
@@ -16,7 +15,6 @@ import gymnasium as gym
 import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
-
 
 from aeq_utils import run_folder as folder
 from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore_training_state, save_checkpoint,
@@ -28,47 +26,6 @@ from aeq_utils.mujoco_warnings import mujoco_warnings_into
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
 STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
-NUMERIC_LIBRARIES = ("torch", "gymnasium", "mujoco", "numpy")  # what computes a run's numbers (pinned)
-
-
-def code_versions():
-    """The versions of what computed a run: the numeric libraries, and the git commit of this code (with
-    "-dirty" where files differ from it; None outside a git checkout). A same-seed rerun needs the same ones."""
-    versions = {}
-    for name in NUMERIC_LIBRARIES:
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = None
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    try:
-        commit = subprocess.run(["git", "-C", repo, "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                                text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", repo, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
-        ok = commit.returncode == 0 and dirty.returncode == 0
-        versions["commit"] = commit.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if ok else None
-    except (OSError, subprocess.TimeoutExpired):
-        versions["commit"] = None
-    return versions
-
-
-def recorded_versions(run_dir, resumed_at=None):
-    """args.json's "versions": [{"from_step": 0, ...}, ...], one entry more when a resume (at step resumed_at)
-    runs under other versions (warned: the steps after it are not those the first versions give)."""
-    history = []
-    if resumed_at is not None:  # its args.json was read and checked by cli.resume_args
-        history = folder.read_args(run_dir).get("versions", [])  # none in a run made before versions were recorded
-    now = code_versions()
-    if history:
-        before = {k: v for k, v in history[-1].items() if k != "from_step"}
-        changed = [f"{k} {before.get(k)} -> {now[k]}" for k in NUMERIC_LIBRARIES if before.get(k) != now[k]]
-        if changed:
-            print(f"warning: resumed at step {resumed_at} under other versions ({', '.join(changed)}): the steps "
-                  "from here on are not the ones the run would have taken", file=sys.stderr)
-        if before == now:
-            return history
-    return [*history, {"from_step": resumed_at or 0, **now}]
 
 
 def log_familiarity_distribution(writer, familiarity, global_step):
@@ -177,7 +134,7 @@ class Run:
                                  "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
         folder.write_args(self.dir, self.script, asdict(replace(args, resume=None)),
-                          recorded_versions(self.dir, self.start_step if self.ckpt is not None else None))
+                          folder.recorded_versions(self.dir, self.start_step if self.ckpt is not None else None))
         self.evaluations = folder.CsvLog(self.dir / folder.EVALUATIONS, folder.EVALUATION_COLUMNS, self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,

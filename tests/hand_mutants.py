@@ -18,10 +18,10 @@ ROOT = Path(__file__).resolve().parent.parent
 # name: (file, the line as it is, the break, the tests that must fail)
 MUTANTS = {
     "final score over the first 10": (
-        "aeq_utils/runs.py", "self.eval_rows[-10:]", "self.eval_rows[:10]",
+        "aeq_utils/run_folder.py", "np.mean(list(returns)[-SCORE_WINDOW:])", "np.mean(list(returns)[:SCORE_WINDOW])",
         ["tests/test_cli.py::test_final_score_is_the_mean_of_the_last_10_evaluations"]),
     "final score over all": (
-        "aeq_utils/runs.py", "self.eval_rows[-10:]", "self.eval_rows",
+        "aeq_utils/run_folder.py", "np.mean(list(returns)[-SCORE_WINDOW:])", "np.mean(list(returns))",
         ["tests/test_cli.py::test_final_score_is_the_mean_of_the_last_10_evaluations"]),
     "actor and targets every step": (
         "aeq_td3.py", "if global_step % args.policy_frequency == 0:", "if True:",
@@ -48,8 +48,8 @@ MUTANTS = {
         "familiarity = 0.95 * (1.0 - torch.rand_like(q_mean))",
         ["tests/test_target.py::test_rf_draws_f_uniform_on_0_1_per_row"]),
     "final.json kept when a resume starts": (
-        "aeq_utils/runs.py", 'remove_if_present(f"{self.dir}/{FINAL}", f"{self.dir}/{CHECKPOINT}.tmp")',
-        'remove_if_present(f"{self.dir}/{CHECKPOINT}.tmp")',
+        "aeq_utils/runs.py", 'for stale in (folder.FINAL, f"{folder.CHECKPOINT}.tmp"):',
+        'for stale in (f"{folder.CHECKPOINT}.tmp",):',
         ["tests/test_checkpoint.py::test_a_resume_of_a_finished_run_that_crashes_leaves_no_final_json"]),
     "the N - 1 standard deviation made N": (
         "aeq_td3.py", "sigma = next_q.std(dim=1, correction=1)", "sigma = next_q.std(dim=1, correction=0)",
@@ -64,7 +64,7 @@ MUTANTS = {
         "aeq_repro/runs.py", "if len(libraries) > 1:", "if False:",
         ["tests/test_report.py::test_a_cell_of_runs_under_other_library_versions_is_pooled_and_said"]),
     "a resume under other versions recorded as if nothing changed": (
-        "aeq_utils/runs.py", "if before == now:", "if True:",
+        "aeq_utils/run_folder.py", "if before == now:", "if True:",
         ["tests/test_checkpoint.py::test_a_resume_under_other_library_versions_warns_and_records_them"]),
 }
 

@@ -4,6 +4,7 @@ familiarity table and numbers from the committed run folders, and that those fol
 (no checkpoints, no TensorBoard events). Fails when a run's files are missing from git (a .gitignore that swallows
 results/runs), when the code's report no longer gives the committed numbers, or when the README's table is stale."""
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -52,6 +53,17 @@ def test_the_readme_shows_the_reports_tables():
     for name in ("results.md", "familiarity_theory.md"):
         table = [line for line in (RESULTS / name).read_text().splitlines() if line.startswith("|")]
         assert table and "\n".join(table) in readme, f"results/README.md's table is not results/{name}'s"
+
+
+def test_the_readmes_title_names_every_row_and_its_text_counts_every_run():
+    """A row or run committed without the README saying so fails: each row name is in its title, and "N runs"
+    (the committed number) in its text."""
+    readme = (RESULTS / "README.md").read_text()
+    folders = [p for p in (RESULTS / "runs").iterdir() if p.is_dir()]
+    rows = {json.loads((folder / "args.json").read_text())["args"]["exp_name"] for folder in folders}
+    title = readme.splitlines()[0]
+    assert all(re.search(rf"(?<![\w-]){re.escape(row)}(?![\w-])", title) for row in rows), (sorted(rows), title)
+    assert f"{len(folders)} runs" in readme, f"results/README.md does not say {len(folders)} runs"
 
 
 def test_the_runs_of_a_row_finished_their_budget_and_differ_only_in_their_seed():
