@@ -178,7 +178,8 @@ def ended(job, run_job):
     entry = next((e for e in reversed(history) if e.get("job") == run_job.job), None)
     if entry is None:
         return Attempt(Outcome.CRASHED, None, None, last_line(str(job.exception())))
-    return Attempt(entry["kind"], None, entry.get("exit"), entry.get("message") or "")
+    final = read_final(RUNS / name) if entry["kind"] is Outcome.DONE else None  # it died after its report
+    return Attempt(entry["kind"], None, entry.get("exit"), entry.get("message") or "", final)
 
 
 def stop_local(names):
