@@ -442,10 +442,10 @@ def train(args: Args):
     instruments = Instruments(args, run.dir, RestoredStateBiasMeter)  # bias.csv and familiarity.csv, if asked for
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
-    # what a checkpoint saves; resuming restores them and returns the observation the run stopped at
-    obs = run.start({"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, obs, instruments)
 
-    with run:  # closes the logs, the instruments and the envs however the loop ends
+    with run:  # closes the logs, the instruments, the envs and the folder's lock however the run ends
+        # what a checkpoint saves; resuming restores them and returns the observation the run stopped at
+        obs = run.start({"agent": agent, "rb": rb, "env": env, "eval_env": eval_env}, obs, instruments)
         for global_step in run.steps():
             if global_step < args.learning_starts:
                 action = env.action_space.sample()

@@ -3,13 +3,12 @@ the critic ensemble with its optimizer state and a batch's activations, against 
 would live (the CPU's, within a cgroup limit if there is one, or the GPU's free memory). Each size is a lower
 bound of what the run allocates (the large tensors alone), so a size that fits is never refused."""
 import contextlib
-import warnings
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
+from aeq_utils.cli import make_env_quietly
 from aeq_utils.errors import UsageError
 
 FLOAT, INT64 = 4, 8  # bytes
@@ -60,9 +59,7 @@ def check_fits(args, device):
         available, where = cpu_available(), "CPU"
     if available is None:
         return
-    with warnings.catch_warnings():  # the flag checks showed the env's warnings already
-        warnings.simplefilter("ignore")
-        env = gym.make(args.env_id)
+    env = make_env_quietly(args.env_id)  # its warnings were shown by the flag checks already
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     env.close()
     total = 0

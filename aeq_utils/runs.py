@@ -96,16 +96,10 @@ class Run:
 
     def start(self, components, obs, instruments):
         """Restores the components from the checkpoint, if resuming, and opens the logs; returns the observation
-        to act on. `components` are what a checkpoint saves and restores (each has state_dict/load_state_dict)."""
+        to act on. `components` are what a checkpoint saves and restores (each has state_dict/load_state_dict).
+        Called inside `with run:`, which closes what it opened if it fails."""
         self.closers += [instruments.close, *(c.close for c in components.values() if isinstance(c, gym.Env))]
-        try:
-            return self.open_logs({**components, **instruments.components}, obs, instruments)
-        except BaseException:
-            self.__exit__()
-            raise
-
-    def open_logs(self, components, obs, instruments):
-        args, device, self.components = self.args, self.device, components
+        args, device, self.components = self.args, self.device, {**components, **instruments.components}
         self.nonfinite = torch.zeros((), dtype=torch.bool, device=device)  # set on device, read when logging
         self.latest, self.eval_rows, self.start_step, wall_time = {}, [], 0, 0.0
         print(f"run folder: {self.dir}", flush=True)
