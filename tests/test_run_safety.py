@@ -114,12 +114,13 @@ def test_ctrl_c_exits_130_and_keeps_the_logs(td3, tmp_path, monkeypatch, capsys)
     assert len(rows) == 2 and rows[1].startswith("100,")  # the first evaluation, flushed before the interrupt
 
 
-def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(checkpointed, tmp_path):
+def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(td3, checkpointed, tmp_path, monkeypatch,
+                                                                   capsys):
     """A real Ctrl-C (SIGINT) in the middle of a run that writes checkpoints: the step in progress ends, a
     checkpoint of it is written, the resume command printed (exit 130); that command continues the run to the
-    files of the run never interrupted."""
+    files of the run never interrupted (both in this process: one torch thread, as the subprocess had)."""
     cwd = copy_of(checkpointed, tmp_path)
-    budget = 1000  # a resume keeps it: the run is still going when the Ctrl-C comes, after step 400
+    budget = 700  # a resume keeps it: the run is still going when the Ctrl-C comes, after step 400
     run = subprocess.Popen(resume_command(budget), cwd=cwd, env=subprocess_env(), stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, preexec_fn=with_default_sigint)
     csv = cwd / "runs" / "r" / "evaluations.csv"
@@ -130,13 +131,12 @@ def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(checkpointed, 
     step = int(re.fullmatch(r"interrupted \(Ctrl-C\) after step (\d+): checkpoint written; continue with: python "
                             rf"{re.escape(str(ROOT / 'aeq_td3.py'))} --resume runs/r", err.strip())[1])
     assert torch.load(cwd / "runs" / "r" / "checkpoint.pt", weights_only=True)["global_step"] == step >= 400
-    resumed = subprocess.run(resume_command(budget), cwd=cwd, env=subprocess_env(), capture_output=True, text=True,
-                             timeout=DEADLINE_S)
-    assert resumed.returncode == 0 and f"resumed from step {step} (of {budget})" in resumed.stdout, resumed.stderr
+    assert main_in_process(td3, resume_command(budget)[2:], cwd, monkeypatch) == 0
+    assert f"resumed from step {step} (of {budget})" in capsys.readouterr().out
     straight = tmp_path / "straight"
     straight.mkdir()
-    cmd = [sys.executable, str(ROOT / "aeq_td3.py"), *TINY_ARGS, "--run-name", "r", "--total-timesteps", str(budget)]
-    assert subprocess.run(cmd, cwd=straight, env=subprocess_env(), capture_output=True, timeout=DEADLINE_S).returncode == 0
+    assert main_in_process(td3, [*TINY_ARGS, "--run-name", "r", "--total-timesteps", str(budget)], straight,
+                           monkeypatch) == 0
     assert csv.read_bytes() == (straight / "runs" / "r" / "evaluations.csv").read_bytes()
 
 
@@ -276,7 +276,7 @@ def test_two_resumes_at_once_one_refuses_and_the_evaluations_are_one_series(chec
     assert steps == list(range(100, 601, 100))
 
 
-def test_a_holder_killed_with_sigkill_leaves_the_folder_free(checkpointed, tmp_path):
+def test_a_holder_killed_with_sigkill_leaves_the_folder_free(td3, checkpointed, tmp_path, monkeypatch, capsys):
     """flock dies with its process: the lock file still names the dead holder, and a resume proceeds."""
     cwd = copy_of(checkpointed, tmp_path)
     holder = subprocess.Popen(resume_command(300), cwd=cwd, env=subprocess_env(), stdout=subprocess.DEVNULL,
@@ -286,10 +286,8 @@ def test_a_holder_killed_with_sigkill_leaves_the_folder_free(checkpointed, tmp_p
     holder.kill()
     holder.wait()
     assert holds(cwd / "runs" / "r.lock", holder)  # the file is left; the lock is not
-    resumed = subprocess.run(resume_command(300), cwd=cwd, env=subprocess_env(), capture_output=True, text=True,
-                             timeout=DEADLINE_S)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resumed from step 200 (of 300)" in resumed.stdout
+    assert main_in_process(td3, resume_command(300)[2:], cwd, monkeypatch) == 0
+    assert "resumed from step 200 (of 300)" in capsys.readouterr().out
 
 
 def test_a_filesystem_without_file_locks_stops_a_run_in_one_line(td3, tmp_path, monkeypatch, capsys):
