@@ -1,8 +1,7 @@
 """The report's runs: every run folder under RUNS_DIR (args.json, evaluations.csv, and where they exist bias.csv,
-familiarity.csv, the TensorBoard scalars of Fig. 5), grouped into configurations: the rows of the table."""
-import csv
+familiarity.csv, the TensorBoard scalars of Fig. 5, each read by aeq_utils/run_folder.py), grouped into
+configurations: the rows of the table."""
 import json
-import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from itertools import pairwise
@@ -13,20 +12,16 @@ import numpy as np
 from aeq_utils import run_folder
 from aeq_utils.errors import UsageError
 from aeq_utils.run_flags import FREE_ON_RESUME
-from aeq_utils.run_folder import ARGS, EVALUATIONS, TENSORBOARD_EVENTS, RunFileError
+from aeq_utils.run_folder import ARGS, EVALUATIONS, RunFileError, read_columns, read_scalars, run_folders, warn
 
 # the instruments' files: {name: (file, the columns the report reads)}
 OPTIONAL_CSVS = {
     "bias": (run_folder.BIAS, ["global_step", "bias_mean", "normalized_bias_mean"]),
-    "familiarity": (run_folder.FAMILIARITY, ["global_step", "index", "transition", "count", "familiarity"])}
+    "familiarity": (run_folder.FAMILIARITY, list(run_folder.FAMILIARITY_COLUMNS))}
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
 # the Args fields a cell does not compare (every other field is the configuration): the folder's, and the
 # flags a resume may change without changing the learning, except the budget (a 100k trial is no 2M run)
 NOT_CONFIGURATION = {"seed", "run_name", "resume"} | (set(FREE_ON_RESUME) - {"total_timesteps"})
-
-
-def warn(message):
-    print(f"warning: {message}", file=sys.stderr)
 
 
 @dataclass
@@ -69,68 +64,6 @@ class Group:
     counted: list = field(default_factory=list)  # the runs in the numbers (finished ones, unless --include-unfinished)
 
 
-def numbers(fields, at):
-    """The floats at positions `at` of a CSV row, or None when one is no number."""
-    try:
-        return [float(fields[i]) for i in at]
-    except ValueError:
-        return None
-
-
-def read_csv(path, columns):
-    """{column: float array} of a CSV's rows, or None when it lacks a column or cannot be read. A row cut short
-    (run_folder.read_rows) or holding a non-number is dropped with a warning naming the file."""
-    try:
-        header, lines, dropped = run_folder.read_rows(path)
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
-        warn(f"{path}: unreadable ({e})")
-        return None
-    missing = [c for c in columns if c not in header]
-    if missing:
-        warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
-        return None
-    at = [header.index(c) for c in columns]
-    kept = [row for row in (numbers(line, at) for line in lines) if row is not None]
-    dropped += len(lines) - len(kept)
-    if dropped:
-        warn(f"{path}: dropped {dropped} truncated or malformed row{'s' if dropped > 1 else ''}")
-    table = np.array(kept, dtype=float).reshape(-1, len(columns))
-    return dict(zip(columns, table.T))
-
-
-def read_scalars(folder, tags):
-    """{tag: (steps, values)} of the TensorBoard scalars among `tags` in the folder's event files."""
-    if not any(folder.glob(TENSORBOARD_EVENTS)):
-        return {}
-    from tensorboard.backend.event_processing import event_accumulator
-
-    # size_guidance 0 keeps every point: the default keeps a random sample, a different one per run
-    acc = event_accumulator.EventAccumulator(str(folder), size_guidance={event_accumulator.SCALARS: 0})
-    try:
-        acc.Reload()
-        return {tag: tuple(np.array([(e.step, e.value) for e in acc.Scalars(tag)], dtype=float).T)
-                for tag in tags if tag in acc.Tags().get("scalars", [])}
-    except Exception as e:  # the reader's errors on a damaged file are not documented: warn, never a traceback
-        warn(f"{folder}: TensorBoard events unreadable ({type(e).__name__}: {e})")
-        return {}
-
-
-def run_folders(runs_dir):
-    """RUNS_DIR itself and every folder below it with args.json; folders with evaluations.csv or TensorBoard
-    events but no args.json are no runs (warned), nor are the earlier attempts scripts/sweep.py moved aside
-    (NAME.failed-N, NAME.mismatched-N: the same seed again)."""
-    runs = []
-    for d in [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]:
-        if not (d / ARGS).exists():
-            if (d / EVALUATIONS).exists() or any(d.glob(TENSORBOARD_EVENTS)):
-                warn(f"{d}: no {ARGS}: not a run, skipped")
-        elif d != runs_dir and run_folder.is_moved_aside(d):
-            warn(f"{d}: an earlier attempt that scripts/sweep.py moved aside: skipped")
-        else:
-            runs.append(d)
-    return runs
-
-
 def read_run(folder, optional):
     """The RunResult of a folder with args.json, or None (warned) when args.json or evaluations.csv is unusable or
     holds no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
@@ -144,7 +77,7 @@ def read_run(folder, optional):
     if not (folder / EVALUATIONS).exists():
         warn(f"{folder}: no {EVALUATIONS}: skipped")
         return None
-    evaluations = read_csv(folder / EVALUATIONS, ["global_step", "return_mean"])
+    evaluations = read_columns(folder / EVALUATIONS, ["global_step", "return_mean"])
     if evaluations is None or len(evaluations["global_step"]) == 0:
         warn(f"{folder}: {EVALUATIONS + ' unusable' if evaluations is None else 'no evaluations yet'}: skipped")
         return None
@@ -158,7 +91,7 @@ def read_run(folder, optional):
     run = RunResult(folder, env_id, exp_name, seed, total, config, evaluations["global_step"],
                     evaluations["return_mean"], finished, versions=saved.get("versions"))
     if optional:
-        tables = {name: read_csv(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
+        tables = {name: read_columns(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
                   if (folder / file).exists()}
         run.optional = {name: t for name, t in tables.items() if t is not None and len(t["global_step"])}
         if scalars := read_scalars(folder, FIG5_TAGS):

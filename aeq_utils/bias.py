@@ -11,11 +11,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from aeq_utils.run_folder import CsvLog
+from aeq_utils.run_folder import BIAS_COLUMNS, CsvLog
 from aeq_utils.sim_state import set_sim_state
 
-BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",
-                "normalized_bias_std")
 BIAS_SEED_OFFSET = 200  # the meter's generator is seeded with the run's seed + this
 BIAS_HORIZON = 1000  # TD3's bias rollouts: until termination or this many steps (gamma^1000 < 5e-5)
 BIAS_STATES_PER_EPISODE = 350  # REDQ's bias setting (n_mc_cutoff): the first 350 states of each episode

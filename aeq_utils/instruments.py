@@ -5,9 +5,7 @@ steps into familiarity.csv. Neither changes the run it measures.
 import torch
 
 from aeq_utils.bias import BIAS_SEED_OFFSET
-from aeq_utils.run_folder import BIAS, FAMILIARITY, CsvLog
-
-FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
+from aeq_utils.run_folder import BIAS, FAMILIARITY, FAMILIARITY_COLUMNS, CsvLog
 
 
 class FamiliarityTracker:

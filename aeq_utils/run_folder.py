@@ -1,8 +1,8 @@
 """The run folder, runs/NAME/, as one contract: the names of its files, the layouts of args.json, final.json and the
-CSVs, the score, when a run is finished, where a moved-aside attempt goes, the lines a script prints that other
-programs read ([status], error:), and the lock that keeps one writer in a folder. The scripts write it
-(aeq_utils/runs.py), scripts/sweep.py plans from it, scripts/report.py reads it: each through here. No torch at
-import (the report's --help stays fast); checkpoint_step imports it when called."""
+CSVs, the score, when a run is finished, where a moved-aside attempt goes, which folders are runs, the lines a
+script prints that other programs read ([status], error:), and the lock that keeps one writer in a folder. The
+scripts write it (aeq_utils/runs.py), scripts/sweep.py plans from it, scripts/report.py reads it: each through
+here. No torch at import (the report's --help stays fast); checkpoint_step imports it when called."""
 import contextlib
 import csv
 import datetime
@@ -30,6 +30,9 @@ ARGS, EVALUATIONS, FINAL, CHECKPOINT = "args.json", "evaluations.csv", "final.js
 BIAS, FAMILIARITY, MUJOCO_WARNINGS, VIDEOS = "bias.csv", "familiarity.csv", "mujoco_warnings.txt", "videos"
 TENSORBOARD_EVENTS = "events.out.tfevents.*"  # a glob: TensorBoard names its files itself
 EVALUATION_COLUMNS = ("global_step", "return_mean", "return_std", "length_mean")
+BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std", "normalized_bias_mean",
+                "normalized_bias_std")
+FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
 SCORE_WINDOW = 10  # the paper's score: the mean of a run's last 10 evaluations
 MOVED_ASIDE = ("failed", "mismatched")  # scripts/sweep.py keeps an earlier attempt as runs/NAME.{kind}-N
 NO_SPACE = (errno.ENOSPC, errno.EDQUOT)  # the errnos of a full disk or quota
@@ -253,6 +256,74 @@ def keep_rows_through(path, step):
     if os.path.exists(path):
         header, rows, _ = read_rows(path)
         CsvLog(path, header, [r for r in rows if int(r[0]) <= step])
+
+
+# ---- reading finished and unfinished folders (scripts/report.py): a damaged file is warned about, never a traceback
+
+def warn(message):
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def numbers(fields, at):
+    """The floats at positions `at` of a CSV row, or None when one is no number."""
+    try:
+        return [float(fields[i]) for i in at]
+    except ValueError:
+        return None
+
+
+def read_columns(path, columns):
+    """{column: float array} of a CSV's rows, or None when it lacks a column or cannot be read. A row cut short
+    (read_rows) or holding a non-number is dropped with a warning naming the file."""
+    try:
+        header, lines, dropped = read_rows(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        warn(f"{path}: unreadable ({e})")
+        return None
+    missing = [c for c in columns if c not in header]
+    if missing:
+        warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
+        return None
+    at = [header.index(c) for c in columns]
+    kept = [row for row in (numbers(line, at) for line in lines) if row is not None]
+    dropped += len(lines) - len(kept)
+    if dropped:
+        warn(f"{path}: dropped {dropped} truncated or malformed row{'s' if dropped > 1 else ''}")
+    table = np.array(kept, dtype=float).reshape(-1, len(columns))
+    return dict(zip(columns, table.T))
+
+
+def read_scalars(run_dir, tags):
+    """{tag: (steps, values)} of the TensorBoard scalars among `tags` in the folder's event files."""
+    if not any(Path(run_dir).glob(TENSORBOARD_EVENTS)):
+        return {}
+    from tensorboard.backend.event_processing import event_accumulator
+
+    # size_guidance 0 keeps every point: the default keeps a random sample, a different one per run
+    acc = event_accumulator.EventAccumulator(str(run_dir), size_guidance={event_accumulator.SCALARS: 0})
+    try:
+        acc.Reload()
+        return {tag: tuple(np.array([(e.step, e.value) for e in acc.Scalars(tag)], dtype=float).T)
+                for tag in tags if tag in acc.Tags().get("scalars", [])}
+    except Exception as e:  # the reader's errors on a damaged file are not documented: warn, never a traceback
+        warn(f"{run_dir}: TensorBoard events unreadable ({type(e).__name__}: {e})")
+        return {}
+
+
+def run_folders(runs_dir):
+    """runs_dir itself and every folder below it with args.json; folders with evaluations.csv or TensorBoard
+    events but no args.json are no runs (warned), nor are the earlier attempts scripts/sweep.py moved aside
+    (NAME.failed-N, NAME.mismatched-N: the same seed again)."""
+    runs = []
+    for d in [runs_dir, *sorted(p for p in runs_dir.rglob("*") if p.is_dir())]:
+        if not (d / ARGS).exists():
+            if (d / EVALUATIONS).exists() or any(d.glob(TENSORBOARD_EVENTS)):
+                warn(f"{d}: no {ARGS}: not a run, skipped")
+        elif d != runs_dir and is_moved_aside(d):
+            warn(f"{d}: an earlier attempt that scripts/sweep.py moved aside: skipped")
+        else:
+            runs.append(d)
+    return runs
 
 
 # ---- what a script prints for other programs

@@ -19,7 +19,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aeq_utils import bias as bias_meters, instruments
+from aeq_utils import bias as bias_meters, instruments, run_folder
 from aeq_utils.sim_state import set_sim_state, sim_state_size
 from conftest import F64_TOL, MLP_F32_TOL, run_main
 
@@ -133,7 +133,7 @@ def test_bias_statistics_by_hand():
     stats = bias_meters.bias_statistics(q, returns)
     bias = np.array([5.0, 15.0, 3.0, -10.0])
     normalized = bias / np.array([10.0, 20.0, 10.0, 50.0])  # max(|return|, 10)
-    assert list(stats) == list(bias_meters.BIAS_COLUMNS[1:])
+    assert list(stats) == list(run_folder.BIAS_COLUMNS[1:])
     np.testing.assert_allclose([stats["q_mean"], stats["mc_return_mean"], stats["bias_mean"], stats["bias_std"]],
                                [q.mean(), returns.mean(), bias.mean(), bias.std()])
     np.testing.assert_allclose([stats["normalized_bias_mean"], stats["normalized_bias_std"]],
@@ -317,7 +317,7 @@ def test_tracked_counts_never_decrease_while_a_transition_lives(algo, tmp_path_f
         tracker.record(t + 1, rb)
         c_max[t + 1] = int(rb.max_count)
     header, rows = read_csv(path)
-    assert header == list(instruments.FAMILIARITY_COLUMNS)
+    assert header == list(run_folder.FAMILIARITY_COLUMNS)
     last = {}
     for step, index, transition, count, familiarity in rows:
         step, index, transition, count = int(step), int(index), int(transition), int(count)
@@ -392,19 +392,19 @@ def test_instrumented_run_writes_bias_and_familiarity(algo, instrumented):
 
     run = instrumented["measured"]
     header, rows = read_csv(run / "bias.csv")
-    assert header == list(bias_meters.BIAS_COLUMNS)
+    assert header == list(run_folder.BIAS_COLUMNS)
     assert [int(r[0]) for r in rows] == [100, 200]  # --bias-eval-frequency 100, 200 steps
     values = np.array(rows, dtype=float)
     assert np.isfinite(values).all()
     np.testing.assert_allclose(values[:, 3], values[:, 1] - values[:, 2], rtol=F64_TOL, atol=F64_TOL)  # bias = Q - return
     header, rows = read_csv(run / "familiarity.csv")
-    assert header == list(instruments.FAMILIARITY_COLUMNS)
+    assert header == list(run_folder.FAMILIARITY_COLUMNS)
     # slot 999 of the 1000-slot buffer is never filled in 200 steps; slot 150 from step 151 on
     assert sorted({(int(r[0]), int(r[1])) for r in rows}) == [(50, 0), (100, 0), (150, 0), (200, 0), (200, 150)]
     acc = EventAccumulator(str(run), size_guidance={"scalars": 0, "histograms": 0})
     acc.Reload()
     tags = acc.Tags()
-    assert {f"bias/{c}" for c in bias_meters.BIAS_COLUMNS[1:]} <= set(tags["scalars"])
+    assert {f"bias/{c}" for c in run_folder.BIAS_COLUMNS[1:]} <= set(tags["scalars"])
     assert {"aeq/familiarity_p10", "aeq/familiarity_p50", "aeq/familiarity_p90"} <= set(tags["scalars"])
     assert "aeq/familiarity_batch" in tags["histograms"]
     p10, p90 = (np.array([e.value for e in acc.Scalars(f"aeq/familiarity_p{p}")]) for p in (10, 90))
