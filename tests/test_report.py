@@ -4,6 +4,7 @@ unfinished runs left out or marked), the IQM and its bootstrap interval against 
 the paper's numbers against the paper's text, the CSV and JSON numbers, which figure files get written with
 which rows and colours, and the bad inputs a user meets (empty or missing folder, a folder without args.json or
 evaluations, a run killed mid-line, a duplicate seed)."""
+import ast
 import csv
 import importlib.util
 import json
@@ -559,3 +560,24 @@ def test_the_reports_help_loads_no_torch():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.stdout.splitlines()[-1] == "[]", proc.stdout + proc.stderr
     assert "usage:" in proc.stdout
+
+
+def test_only_run_folder_spells_the_run_folders_file_names():
+    """Issue 26: each fact of the run folder has one owner. A file name or line prefix spelled again in code
+    elsewhere (a string that is the name, or a path ending in it) would go on reading the old name after
+    run_folder.py renames it; messages may name the files in prose."""
+    from aeq_utils import run_folder
+    names = {run_folder.ARGS, run_folder.EVALUATIONS, run_folder.FINAL, run_folder.CHECKPOINT, run_folder.BIAS,
+             run_folder.FAMILIARITY, run_folder.MUJOCO_WARNINGS, run_folder.STATUS.strip()}
+    folders = ("aeq_utils", "aeq_repro", "scripts", "theory", "benchmarks")
+    sources = [ROOT / "aeq_td3.py", ROOT / "aeq_sac.py"] + [p for f in folders for p in (ROOT / f).glob("*.py")]
+    spelled = []
+    for path in sources:
+        if path.name == "run_folder.py":
+            continue
+        tree = ast.parse(path.read_text())
+        docstrings = {id(node.value) for node in ast.walk(tree) if isinstance(node, ast.Expr)}  # and Args' fields'
+        spelled += [f"{path.relative_to(ROOT)}:{node.lineno}: {name}" for node in ast.walk(tree)
+                    if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
+                    for name in names if node.value.strip() == name or node.value.endswith("/" + name)]
+    assert len(sources) > 20 and not spelled, spelled
