@@ -45,6 +45,10 @@ class RunFileError(ValueError):
     """A run folder's file that is missing or unreadable; the message says which and why."""
 
 
+def warn(message):
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def model_file(exp_name):
     return f"{exp_name}.cleanrl_model"  # --save-model's file, CleanRL's name
 
@@ -166,8 +170,8 @@ def recorded_versions(run_dir, resumed_at=None):
         before = {k: v for k, v in history[-1].items() if k != "from_step"}
         changed = [f"{k} {before.get(k)} -> {now[k]}" for k in NUMERIC_LIBRARIES if before.get(k) != now[k]]
         if changed:
-            print(f"warning: resumed at step {resumed_at} under other versions ({', '.join(changed)}): the steps "
-                  "from here on are not the ones the run would have taken", file=sys.stderr)
+            warn(f"resumed at step {resumed_at} under other versions ({', '.join(changed)}): the steps from here on "
+                 "are not the ones the run would have taken")
         if before == now:
             return history
     return [*history, {"from_step": resumed_at or 0, **now}]
@@ -259,10 +263,6 @@ def keep_rows_through(path, step):
 
 
 # ---- reading finished and unfinished folders (scripts/report.py): a damaged file is warned about, never a traceback
-
-def warn(message):
-    print(f"warning: {message}", file=sys.stderr)
-
 
 def numbers(fields, at):
     """The floats at positions `at` of a CSV row, or None when one is no number."""

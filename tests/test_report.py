@@ -20,6 +20,7 @@ from scipy import stats
 
 from aeq_repro import figures, runs as report_runs, tables
 from aeq_repro.grid import VARIANTS
+from aeq_utils import run_folder
 from aeq_utils.run_flags import FREE_ON_RESUME
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -566,7 +567,6 @@ def test_only_run_folder_spells_the_run_folders_file_names():
     """Issue 26: each fact of the run folder has one owner. A file name or line prefix spelled again in code
     elsewhere (a string that is the name, or a path ending in it) would go on reading the old name after
     run_folder.py renames it; messages may name the files in prose."""
-    from aeq_utils import run_folder
     names = {run_folder.ARGS, run_folder.EVALUATIONS, run_folder.FINAL, run_folder.CHECKPOINT, run_folder.BIAS,
              run_folder.FAMILIARITY, run_folder.MUJOCO_WARNINGS, run_folder.STATUS.strip()}
     folders = ("aeq_utils", "aeq_repro", "scripts", "theory", "benchmarks")
@@ -576,7 +576,7 @@ def test_only_run_folder_spells_the_run_folders_file_names():
         if path.name == "run_folder.py":
             continue
         tree = ast.parse(path.read_text())
-        docstrings = {id(node.value) for node in ast.walk(tree) if isinstance(node, ast.Expr)}  # and Args' fields'
+        docstrings = {id(node.value) for node in ast.walk(tree) if isinstance(node, ast.Expr)}  # Args' field docs too
         spelled += [f"{path.relative_to(ROOT)}:{node.lineno}: {name}" for node in ast.walk(tree)
                     if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
                     for name in names if node.value.strip() == name or node.value.endswith("/" + name)]
