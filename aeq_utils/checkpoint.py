@@ -10,7 +10,6 @@ import os
 import pickle
 import random
 import signal
-import sys
 from dataclasses import asdict, fields
 
 import gymnasium as gym
@@ -20,7 +19,7 @@ import torch
 from aeq_utils.device import device_name
 from aeq_utils.errors import UsageError
 from aeq_utils.run_flags import FREE_ON_RESUME
-from aeq_utils.run_folder import CHECKPOINT, write_atomically
+from aeq_utils.run_folder import CHECKPOINT, warn, write_atomically
 
 
 class Stop:
@@ -133,9 +132,8 @@ def set_global_rng_state(state, device):
     if len(state["cuda"]) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(state["cuda"])
     else:  # the CUDA draws (TD3's noise, SAC's actions, the batches) start from the seed's stream instead
-        print(f"warning: the checkpoint holds the CUDA random state of {len(state['cuda'])} GPUs and this machine "
-              f"has {torch.cuda.device_count()}: CUDA's random draws are not those of an uninterrupted run",
-              file=sys.stderr)
+        warn(f"the checkpoint holds the CUDA random state of {len(state['cuda'])} GPUs and this machine has "
+             f"{torch.cuda.device_count()}: CUDA's random draws are not those of an uninterrupted run")
 
 
 def to_device(value, device):
@@ -189,11 +187,11 @@ def restore_training_state(ckpt, components, device):
         obj.load_state_dict(ckpt[name])
     set_global_rng_state(ckpt["rng"], device)  # last: nothing after it may draw
     if ckpt["torch_threads"] != torch.get_num_threads():
-        print(f"warning: the run used {ckpt['torch_threads']} torch threads and resumes with "
-              f"{torch.get_num_threads()}: on the CPU it will not match an uninterrupted run", file=sys.stderr)
+        warn(f"the run used {ckpt['torch_threads']} torch threads and resumes with {torch.get_num_threads()}: on "
+             "the CPU it will not match an uninterrupted run")
     # checkpoints from before the device was recorded were all made on the CPU
     made_on, resumed_on = ckpt.get("device", "cpu"), device_name(device)
     if made_on != resumed_on:
-        print(f"warning: the run computed on {made_on} and resumes on {resumed_on}: floats round differently "
-              "there, so it will not match an uninterrupted run", file=sys.stderr)
+        warn(f"the run computed on {made_on} and resumes on {resumed_on}: floats round differently there, so it "
+             "will not match an uninterrupted run")
     return ckpt["global_step"], to_device(ckpt["loop"], device)
