@@ -12,7 +12,7 @@ from submitit.slurm.slurm import SlurmInfoWatcher
 
 from aeq_repro.ledger import LOGS
 from aeq_utils.errors import UsageError
-from aeq_utils.run_folder import last_status, try_lock
+from aeq_utils.run_folder import last_status, open_lock, try_lock
 
 HEARTBEAT_S, STALE_S = 30, 300  # a running job touches NAME.alive this often; older than STALE_S: dead
 # sacct states of a job that will still run (PREEMPTED is final: a requeued job shows REQUEUED, then PENDING)
@@ -41,7 +41,7 @@ class Locks:
             if dry_run and not path.exists():
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            f = open(path, "a")
+            f = open_lock(path, "a")
             try:
                 locked = try_lock(f, path)
             except UsageError:

@@ -1,10 +1,12 @@
 """The report's runs: every run folder under RUNS_DIR (args.json, evaluations.csv, and where they exist bias.csv,
 familiarity.csv, the TensorBoard scalars of Fig. 5, each read by aeq_utils/run_folder.py), grouped into
 configurations: the rows of the table."""
+import contextlib
+import datetime
+import itertools
 import json
 from collections import defaultdict
 from dataclasses import dataclass, field
-from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -37,11 +39,16 @@ class RunResult:
     returns: np.ndarray  # the return_mean of each evaluation
     finished: bool
     optional: dict = field(default_factory=dict)  # "bias", "familiarity": {column: array}; "scalars": {tag: (x, y)}
-    versions: list | None = None  # args.json's "versions": the libraries and commit it ran under, per resume
+    versions: list | None = None  # args.json's "versions": the libraries, commit and machine, per resume
+    started: str | None = None  # args.json's "started" (UTC), absent in runs made before it was recorded
 
     @property
     def libraries(self):
         return run_folder.libraries(self.versions)
+
+    @property
+    def machines(self):
+        return run_folder.machines(self.versions)
 
     @property
     def score(self):
@@ -81,6 +88,12 @@ def read_run(folder, optional):
     if evaluations is None or len(evaluations["global_step"]) == 0:
         warn(f"{folder}: {EVALUATIONS + ' unusable' if evaluations is None else 'no evaluations yet'}: skipped")
         return None
+    nonfinite = np.flatnonzero(~np.isfinite(evaluations["return_mean"]))
+    if len(nonfinite):  # a mean or a figure with it would be nan or inf throughout
+        first = nonfinite[0]
+        warn(f"{folder}: {EVALUATIONS} holds a return of {evaluations['return_mean'][first]} (step "
+             f"{int(evaluations['global_step'][first])}): left out of its cell and the figures")
+        return None
     total = args.get("total_timesteps")
     try:
         finished = run_folder.finished(folder, total)  # the sweep's done, by the same rule
@@ -89,7 +102,7 @@ def read_run(folder, optional):
         finished = False
     config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.get("script")}
     run = RunResult(folder, env_id, exp_name, seed, total, config, evaluations["global_step"],
-                    evaluations["return_mean"], finished, versions=saved.get("versions"))
+                    evaluations["return_mean"], finished, versions=saved.get("versions"), started=saved.get("started"))
     if optional:
         tables = {name: read_columns(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
                   if (folder / file).exists()}
@@ -123,26 +136,52 @@ def by_row(groups):
     return list(rows.values())
 
 
+def start_time(run):
+    """A run's start as a unix time: args.json's "started", else, in a run made before it was recorded, the time
+    in its default folder name; None when neither holds one."""
+    with contextlib.suppress(TypeError, ValueError):  # absent, or edited into no time
+        return datetime.datetime.fromisoformat(run.started).timestamp()
+    return run_folder.default_name_time(run.folder.name)
+
+
+def newest(tries, include_unfinished):
+    """(the try of one seed that its row keeps, the rule that chose it): the newest of those the row would count
+    (finished ones, unless include_unfinished; of all when none is) by start_time; the last by path if one has
+    no start time."""
+    countable = [r for r in tries if include_unfinished or r.finished] or tries
+    times = [start_time(r) for r in countable]
+    if None in times:
+        return max(countable, key=lambda r: str(r.folder)), "the last folder by path (one has no start time)"
+    if all(r.started for r in countable):
+        rule = "args.json's start time"
+    else:
+        rule = "start time (args.json's, or the folder name's where args.json has none)"
+    return countable[max(range(len(countable)), key=times.__getitem__)], rule
+
+
 def group_runs(runs, include_unfinished=False, strict=False):
-    """[Group] sorted by env, exp_name and label: one per configuration. A seed that occurs twice in a
-    configuration is named in a warning (both folders) and left out of its row; with `strict`, a UsageError."""
+    """[Group] sorted by env, exp_name and label: one per configuration. Of the tries of a seed that occurs more
+    than once in a configuration, the row keeps the newest (newest()), in a warning that names them all; with
+    `strict`, a UsageError."""
     configurations = defaultdict(list)
     for run in runs:
         configurations[run.env_id, run.exp_name, json.dumps(run.config, sort_keys=True)].append(run)
     groups = []
     for (env_id, exp_name, _), members in configurations.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0, str(r.folder)))
-        twice = {first.seed for first, second in pairwise(members) if first.seed == second.seed}  # neighbours
-        for seed in sorted(twice, key=str):
-            folders = " and ".join(str(r.folder) for r in members if r.seed == seed)
-            message = (f"{folders} are all seed {seed} of one configuration ({env_id}, {exp_name}): a cell counts "
-                       "each seed once")
+        for seed, tries in itertools.groupby(list(members), key=lambda r: r.seed):
+            if len(tries := list(tries)) == 1:
+                continue
             if strict:
-                raise UsageError(f"{message}; move all but one of them out of the folder reported")
-            warn(f"{message}, so the row leaves them all out (move all but one elsewhere; --strict refuses)")
-        members = [r for r in members if r.seed not in twice]
-        if not members:
-            continue
+                raise UsageError(f"{' and '.join(str(r.folder) for r in tries)} are all seed {seed} of one "
+                                 f"configuration ({env_id}, {exp_name}): a cell counts each seed once; move all but "
+                                 "one of them out of the folder reported")
+            kept, rule = newest(tries, include_unfinished)
+            left_out = [r for r in tries if r is not kept]
+            warn(f"seed {seed} of {env_id} {exp_name} was run {len(tries)} times: the row keeps {kept.folder}, the "
+                 f"newest by {rule}, and leaves out {' and '.join(str(r.folder) for r in left_out)} (--strict "
+                 "refuses)")
+            members = [r for r in members if r.seed != seed or r is kept]
         counted = members if include_unfinished else [r for r in members if r.finished]
         groups.append(Group(env_id, exp_name, members[0].config, members, counted=counted))
     # two configurations under one row name: label each by the flags where they differ
@@ -164,6 +203,8 @@ def group_runs(runs, include_unfinished=False, strict=False):
         if len(libraries) > 1:
             warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
                  f"({' | '.join(libraries)}); args.json's \"versions\" says which run used which")
-    if not groups:
-        raise UsageError("nothing to report: every run is a same-seed duplicate")
+        machines = sorted({m for r in g.counted for m in r.machines})
+        if len(machines) > 1:  # the same seed gives other numbers on each
+            warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made on different machines "
+                 f"({' | '.join(machines)}); args.json's \"versions\" says which run used which")
     return sorted(groups, key=lambda g: (g.env_id, g.exp_name, g.label))

@@ -1,5 +1,7 @@
-"""Where a run computes: the device, deterministic CUDA kernels, and the name a checkpoint records for it."""
+"""Where a run computes: the device, deterministic CUDA kernels, and the names a checkpoint and args.json record
+for it."""
 import os
+import platform
 
 import torch
 
@@ -24,3 +26,22 @@ def device_name(device):
     it and a resume on another warns."""
     device = torch.device(device)
     return f"cuda ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else device.type
+
+
+def cpu_model():
+    """The CPU's model name ("AMD EPYC", "Intel(R) Xeon(R) Platinum ..."), or what the platform says of it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def machine(device):
+    """What computed a run, for args.json's "versions": the same seed gives other numbers on another device, CPU
+    or kernel set (AVX2 / AVX512 / DEFAULT), or with another torch thread count."""
+    computed = {"device": device_name(device), "cpu": cpu_model(),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads()}
+    if torch.cuda.is_available():  # present, whether or not the run uses it
+        computed["gpu"] = torch.cuda.get_device_name()
+    return computed

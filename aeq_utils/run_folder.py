@@ -57,6 +57,12 @@ def default_name(env_id, exp_name, seed):
     return f"{env_id}__{exp_name}__{seed}__{int(time.time())}"
 
 
+def default_name_time(name):
+    """The unix time in a default run name (with make_folder's -N suffix), or None in a name of another form."""
+    found = re.fullmatch(r".+__.+__.+__(\d+)(-\d+)?", name)
+    return int(found[1]) if found else None
+
+
 def score(returns):
     return float(np.mean(list(returns)[-SCORE_WINDOW:]))
 
@@ -121,14 +127,21 @@ def read_json(path):
     return saved
 
 
-def write_args(run_dir, script, args, versions):
-    """args.json: the script's name, its Args as a dict, and the versions it ran under (one entry per resume
-    under other ones)."""
-    write_json(Path(run_dir) / ARGS, {"script": script, "args": args, "versions": versions})
+def utc_now():
+    """args.json's "started": when a run started fresh, in UTC (the report keeps the newest of a seed's tries)."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat()
+
+
+def write_args(run_dir, script, args, versions, started):
+    """args.json: the script's name, its Args as a dict, the versions and machine it ran under (one entry per
+    resume under other ones) and when it started (None: a run made before it was recorded)."""
+    saved = {"script": script, "args": args, "versions": versions}
+    write_json(Path(run_dir) / ARGS, saved | ({"started": started} if started else {}))
 
 
 def read_args(run_dir):
-    """args.json as {"script", "args": {field: value}, "versions": [...] (absent in early runs)}."""
+    """args.json as {"script", "args": {field: value}, "versions": [...], "started"} ("versions" absent in early
+    runs, "started" in runs before 2026-12)."""
     if not Path(run_dir).is_dir():
         raise RunFileError("no such folder")
     saved = read_json(Path(run_dir) / ARGS)
@@ -159,13 +172,14 @@ def code_versions():
     return versions
 
 
-def recorded_versions(run_dir, resumed_at=None):
+def recorded_versions(run_dir, computed_on, resumed_at=None):
     """args.json's "versions": [{"from_step": 0, ...}, ...], one entry more when a resume (at step resumed_at)
-    runs under other versions (warned: the steps after it are not those the first versions give)."""
+    runs under other versions (warned: the steps after it are not those the first versions give) or on another
+    machine (`computed_on`: aeq_utils.device.machine's; the checkpoint's resume warns of a device change)."""
     history = []
     if resumed_at is not None:  # its args.json was read and checked by cli.resume_args
         history = read_args(run_dir).get("versions", [])  # none in a run made before versions were recorded
-    now = code_versions()
+    now = code_versions() | computed_on
     if history:
         before = {k: v for k, v in history[-1].items() if k != "from_step"}
         changed = [f"{k} {before.get(k)} -> {now[k]}" for k in NUMERIC_LIBRARIES if before.get(k) != now[k]]
@@ -179,8 +193,16 @@ def recorded_versions(run_dir, resumed_at=None):
 
 def libraries(versions):
     """The numeric libraries' versions of a run's "versions" (several where a resume changed them); () unrecorded."""
-    return tuple(sorted({", ".join(f"{k} {v}" for k, v in sorted(entry.items()) if k not in ("from_step", "commit"))
+    return tuple(sorted({", ".join(f"{k} {entry.get(k)}" for k in sorted(NUMERIC_LIBRARIES))
                          for entry in versions or []}))
+
+
+def machines(versions):
+    """The machines of a run's "versions" ("cpu on AMD EPYC (AVX2, 1 torch thread)"; several where a resume moved
+    it); () where unrecorded (runs before 2026-12)."""
+    return tuple(sorted({f"{entry['device']} on {entry['cpu']} ({entry['cpu_capability']}, {entry['torch_threads']} "
+                         f"torch thread{'s' if entry['torch_threads'] != 1 else ''})"
+                         for entry in versions or [] if "device" in entry}))
 
 
 def write_final(run_dir, final_score, global_step, wall_time_s):
@@ -359,6 +381,17 @@ def lock_path(run_dir):
     return Path(run_dir).parent / f"{Path(run_dir).name}.lock"
 
 
+def open_lock(path, mode="a+"):
+    """The lock file at `path`, opened (made if missing); a path that is no file, or one this user may not open,
+    is a UsageError naming it."""
+    try:
+        return open(path, mode)
+    except IsADirectoryError:
+        raise UsageError(f"the lock file {path} is a folder: remove it (it holds nothing a run needs)") from None
+    except OSError as e:  # PermissionError, a dangling link into a missing folder
+        raise UsageError(f"cannot open the lock file {path} ({e.strerror}): make it writable or remove it") from None
+
+
 def try_lock(f, path):
     """flock(f), exclusive, not waiting: True, or False when another process holds it. A filesystem without file
     locks stops the program: nothing would keep two writers apart."""
@@ -386,7 +419,7 @@ def hold(run_dir):
     flock goes with its process, however it ends (SIGKILL too), so a dead holder never leaves a folder locked.
     A folder another process holds is a UsageError of exit 73 naming the holder."""
     path = lock_path(run_dir)
-    f = inherited_lock(path) or open(path, "a+")
+    f = inherited_lock(path) or open_lock(path)
     try:
         locked = try_lock(f, path)
         f.seek(0)

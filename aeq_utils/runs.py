@@ -19,6 +19,7 @@ from tqdm import tqdm
 from aeq_utils import run_folder as folder
 from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore_training_state, save_checkpoint,
                                   tensor_bytes, to_device, training_state)
+from aeq_utils.device import machine
 from aeq_utils.errors import Stopped, TrainingDiverged
 from aeq_utils.memory import check_fits
 from aeq_utils.mujoco_warnings import mujoco_warnings_into
@@ -127,8 +128,10 @@ class Run:
             self.writer.add_text("hyperparameters",
                                  "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
+        resumed_at = self.start_step if self.ckpt is not None else None
+        started = folder.read_args(self.dir).get("started") if resumed_at is not None else folder.utc_now()
         folder.write_args(self.dir, self.script, asdict(replace(args, resume=None)),
-                          folder.recorded_versions(self.dir, self.start_step if self.ckpt is not None else None))
+                          folder.recorded_versions(self.dir, machine(device), resumed_at), started)
         self.evaluations = folder.CsvLog(self.dir / folder.EVALUATIONS, folder.EVALUATION_COLUMNS, self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,

@@ -7,11 +7,12 @@ A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py 
 folders scripts/sweep.py moved aside (NAME.failed-N, NAME.mismatched-N) are none. A run's score is the mean of its
 last 10 evaluations; it is finished when its final.json is at its budget. A table cell holds the runs of one
 configuration (one script, env, exp_name, every flag the same but seed, run_name, resume and the flags a resume may
-change, except total_timesteps), each seed once (a seed found twice is named and left out; --strict refuses): the
-mean ± sample sd (n - 1) of the scores, their IQM with its 95% percentile bootstrap interval from 5 seeds on
-(below: the seeds' range, so named). Unfinished runs are left out, and the cell says so (`(3 of 5 at 2M, 2 left
-out)`); --include-unfinished counts them. The table goes to stdout; --out DIR also writes DIR/results.md and a
-figure per table and figure of the paper the runs have (docs/reproducing.md lists them). The code is in
+change, except total_timesteps), each seed once (of a seed's tries the newest, named in a warning; --strict
+refuses): the mean ± sample sd (n - 1) of the scores, their IQM with its 95% percentile bootstrap interval from 5
+seeds on (below: the seeds' range, so named). Unfinished runs are left out, and the cell says so (`(3 of 5 at 2M, 2
+left out)`); --include-unfinished counts them. A run with a non-finite return is left out, with a warning. The
+table goes to stdout; --out DIR also writes DIR/results.md and a figure per table and figure of the paper the runs
+have (docs/reproducing.md lists them). The code is in
 aeq_repro/ (runs, tables, figures), aeq_utils/run_folder.py and theory/measured.py.
 """
 import argparse
@@ -50,8 +51,8 @@ def main(argv=None):
     parser.add_argument("--include-unfinished", action="store_true",
                         help="count the runs without final.json (in progress or stopped) in the cells and plots")
     parser.add_argument("--strict", action="store_true",
-                        help="refuse (exit 1) runs that repeat a seed of their configuration, instead of leaving "
-                             "them out of its row")
+                        help="refuse (exit 1) runs that repeat a seed of their configuration, instead of keeping "
+                             "the newest try in its row")
     args = parser.parse_args(argv)
     from aeq_repro.runs import group_runs, load_runs
     from aeq_repro.tables import csv_table, markdown_table, results_table

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 
+from aeq_utils import device
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.errors import UsageError
 from conftest import DEADLINE_S, ROOT, SCRIPT_TINY_ARGS, main_in_process, subprocess_env
@@ -438,6 +439,43 @@ def test_a_resume_under_other_library_versions_warns_and_records_them(runs, algo
         "from here on are not the ones the run would have taken"]
     versions = json.loads((run_dir / "args.json").read_text())["versions"]
     assert versions == [{**now, "mujoco": "3.0.0"}, {**now, "from_step": TOTAL, "mujoco": mujoco.__version__}]
+
+
+def test_a_resume_on_another_machine_appends_its_own_and_keeps_the_start_time(runs, algo, base_args, tmp_path,
+                                                                              monkeypatch, capsys):
+    # args.json records each machine a run computed on: the same seed gives other numbers on another CPU
+    def made_elsewhere(run_dir):
+        saved = json.loads((run_dir / "args.json").read_text())
+        saved["versions"][0] |= {"cpu": "Another CPU", "cpu_capability": "AVX512"}
+        (run_dir / "args.json").write_text(json.dumps(saved))
+
+    run_dir = _copy_run(runs, "reference", tmp_path, made_elsewhere)
+    before = json.loads((run_dir / "args.json").read_text())
+    proc = main_in_process(algo, resume_flags(base_args), tmp_path, monkeypatch, capsys)
+    assert proc.returncode == 0, proc.stderr
+    after = json.loads((run_dir / "args.json").read_text())
+    here = device.machine("cpu")
+    assert here["cpu"] == device.cpu_model() and here["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert after["versions"] == [before["versions"][0], {**before["versions"][0], **here, "from_step": TOTAL}]
+    assert after["started"] == before["started"]
+
+
+def test_a_resume_of_a_run_that_recorded_no_machine_records_this_one(runs, algo, base_args, tmp_path, monkeypatch,
+                                                                     capsys):
+    # a run made before args.json held the machine and the start time (results/'s early ones) still resumes
+    def made_before_machines_were_recorded(run_dir):
+        saved = json.loads((run_dir / "args.json").read_text())
+        del saved["started"]
+        saved["versions"] = [{k: v for k, v in saved["versions"][0].items() if k not in device.machine("cpu")}]
+        (run_dir / "args.json").write_text(json.dumps(saved))
+
+    run_dir = _copy_run(runs, "reference", tmp_path, made_before_machines_were_recorded)
+    old = json.loads((run_dir / "args.json").read_text())["versions"][0]
+    proc = main_in_process(algo, resume_flags(base_args), tmp_path, monkeypatch, capsys)
+    assert proc.returncode == 0, proc.stderr
+    after = json.loads((run_dir / "args.json").read_text())
+    assert after["versions"] == [old, {**old, **device.machine("cpu"), "from_step": TOTAL}]
+    assert "started" not in after  # unknown, so not made up
 
 
 def test_a_resume_under_the_same_versions_keeps_one_record(runs, algo, base_args, tmp_path, monkeypatch, capsys):

@@ -6,6 +6,7 @@ the other bad inputs run main() in process (a subprocess costs a Python + torch 
 before training). Training runs are few and tiny (200 Hopper steps) and run in parallel where they are independent.
 """
 import csv
+import datetime
 import math
 import signal
 import subprocess
@@ -19,6 +20,7 @@ import numpy as np
 import pytest
 import torch
 
+from aeq_utils.device import cpu_model
 from conftest import DEADLINE_S, EPS32, F64_TOL, main_in_process, run_main
 
 AEQ_SCALARS = ["aeq/penalty", "aeq/familiarity", "aeq/max_count", "aeq/uncertainty", "aeq/ensemble_mean_q"]
@@ -143,6 +145,14 @@ def test_run_folder_records_script_and_args(runs, script_name, run_args):
         "numpy": np.__version__}
     if commit.returncode == 0:
         assert versions["commit"].removesuffix("-dirty") == commit.stdout.strip()
+    # and the machine: the device it computed on (--no-cuda: the CPU, whatever the flag's default), the CPU and
+    # torch's kernel set, the thread count; the same seed gives other numbers on another
+    assert versions["device"] == "cpu" and saved["args"]["cuda"] is False
+    assert versions["cpu"] == cpu_model() and versions["cpu"]
+    assert versions["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert versions["torch_threads"] == torch.get_num_threads() == 1  # conftest's, for the runs in process
+    started = datetime.datetime.fromisoformat(saved["started"])
+    assert started.tzinfo == datetime.timezone.utc and started <= datetime.datetime.now(datetime.timezone.utc)
 
 
 # each script's own scalars: SAC's entropy coefficient, its loss and the policy's entropy

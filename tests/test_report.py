@@ -131,34 +131,73 @@ def test_flags_that_do_not_change_the_learning_share_a_cell(tmp_path, capsys):
     assert "total_timesteps" not in report_runs.NOT_CONFIGURATION
 
 
-def test_a_seed_twice_in_one_configuration_is_left_out_of_its_row_and_the_rest_reported(tmp_path, capsys):
-    """The short try run twice: the two are named in one line and kept out of their row; every other row is
-    printed, exit 0. --strict refuses instead (scripted use)."""
+def started(folder, when):
+    """Sets args.json's start time (UTC), as a run writes it when it starts fresh."""
+    saved = json.loads((folder / "args.json").read_text())
+    (folder / "args.json").write_text(json.dumps({**saved, "started": when}))
+    return folder
+
+
+def test_a_seed_tried_twice_reports_the_newest_try_in_one_warning_and_strict_refuses(tmp_path, capsys):
+    """The short try run twice: the row shows the newer try, one line names both, every row is printed, exit 0.
+    The folders' path order is the reverse of their start order: the start time decides, not the path."""
     runs = tmp_path / "runs"
-    first = write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0] * 3)
-    copy = write_run(runs, "backup/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3)
-    write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [20.0] * 3, seed=2)  # the row keeps its other seed
+    newer = started(write_run(runs, "a/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3), "2026-12-22T09:00:00+00:00")
+    older = started(write_run(runs, "b/HalfCheetah-v5__AEQ-TD3__1", [10.0] * 3), "2026-12-22T08:00:00+00:00")
+    write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [20.0] * 3, seed=2)  # the row's other seed
     write_run(runs, "other/HalfCheetah-v5__AEQ-TD3__1", [12.0] * 3, total_timesteps=30_000)  # another config
     out, err = run_report(capsys, runs)
-    twice = [line for line in err.splitlines() if "seed 1 of one configuration" in line]
-    assert twice == [f"warning: {first} and {copy} are all seed 1 of one configuration (HalfCheetah-v5, AEQ-TD3): a "
-                     "cell counts each seed once, so the row leaves them all out (move all but one elsewhere; "
-                     "--strict refuses)"]
-    assert "| HalfCheetah-v5 | AEQ-TD3 [total_timesteps=15000] | 1 | 15000 | 20.0 " in out, out  # seed 2 alone
+    assert [line for line in err.splitlines() if "seed 1" in line] == [
+        f"warning: seed 1 of HalfCheetah-v5 AEQ-TD3 was run 2 times: the row keeps {newer}, the newest by "
+        f"args.json's start time, and leaves out {older} (--strict refuses)"]
+    assert "| HalfCheetah-v5 | AEQ-TD3 [total_timesteps=15000] | 2 | 15000 | 16.0 ± 5.7 " in out, out  # 12 and 20
     assert "| HalfCheetah-v5 | AEQ-TD3 [total_timesteps=30000] | 1 | 15000 | 12.0 " in out, out
     with pytest.raises(SystemExit) as e:
         report.main([str(runs), "--strict"])
-    assert e.value.code == (f"error: {first} and {copy} are all seed 1 of one configuration (HalfCheetah-v5, "
+    assert e.value.code == (f"error: {newer} and {older} are all seed 1 of one configuration (HalfCheetah-v5, "
                             "AEQ-TD3): a cell counts each seed once; move all but one of them out of the folder "
                             "reported")
     assert capsys.readouterr().out == ""
-    for seed_2 in runs.glob("HalfCheetah-v5__AEQ-TD3__2"):
-        shutil.rmtree(seed_2)
-    shutil.rmtree(runs / "other")
-    with pytest.raises(SystemExit) as e:  # nothing left to report
-        report.main([str(runs)])
-    assert e.value.code == "error: nothing to report: every run is a same-seed duplicate"
 
+
+def test_a_crashed_newer_try_leaves_the_finished_older_one_in_its_row(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    older = started(write_run(runs, "HalfCheetah-v5__AEQ-TD3__1__1700000000", [10.0] * 3), "2026-12-22T08:00:00Z")
+    crashed = started(write_run(runs, "HalfCheetah-v5__AEQ-TD3__1__1800000000", [99.0], finished=False,
+                                total_timesteps=15000), "2026-12-22T09:00:00Z")
+    out, err = run_report(capsys, runs)
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 15000 | 10.0 " in row_of(out, "HalfCheetah-v5", "AEQ-TD3")
+    assert f"the row keeps {older}, the newest by args.json's start time, and leaves out {crashed}" in err
+    # --include-unfinished counts unfinished runs, so the newest try of all is kept, crashed or not
+    out, err = run_report(capsys, runs, "--include-unfinished")
+    assert "| 99.0 " in row_of(out, "HalfCheetah-v5", "AEQ-TD3")
+    assert f"the row keeps {crashed}" in err
+
+
+def test_tries_without_a_start_time_are_ordered_by_their_folder_names_time_then_by_path(tmp_path, capsys):
+    # runs made before args.json recorded "started": the default name's unix time; without one, the last by path
+    runs = tmp_path / "runs"
+    newer = write_run(runs, "a/HalfCheetah-v5__AEQ-TD3__1__1800000000-2", [12.0] * 3)
+    older = started(write_run(runs, "b/HalfCheetah-v5__AEQ-TD3__1__1900000000", [10.0] * 3),
+                    "2026-12-22T08:00:00+00:00")  # 1766390400: before the other's 1800000000
+    err = run_report(capsys, runs).err
+    assert (f"the row keeps {newer}, the newest by start time (args.json's, or the folder name's where args.json "
+            f"has none), and leaves out {older}") in err
+    write_run(runs, "c/renamed", [14.0] * 3)  # no start time anywhere
+    err = run_report(capsys, runs).err
+    assert (f"the row keeps {runs / 'c/renamed'}, the newest by the last folder by path (one has no start time), "
+            f"and leaves out {newer} and {older}") in err
+
+
+def test_a_non_finite_return_leaves_its_run_out_of_its_cell_and_the_figures(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    write_run(runs, "HalfCheetah-v5__AEQ-TD3__1", [10.0, float("nan"), 12.0])
+    write_run(runs, "HalfCheetah-v5__AEQ-TD3__2", [20.0] * 3, seed=2)
+    out, err = run_report(capsys, runs, "--out", tmp_path / "report")
+    assert [line for line in err.splitlines() if "nan" in line] == [
+        f"warning: {runs / 'HalfCheetah-v5__AEQ-TD3__1'}: evaluations.csv holds a return of nan (step 10000): left "
+        "out of its cell and the figures"]
+    assert "| HalfCheetah-v5 | AEQ-TD3 | 1 | 15000 | 20.0 " in row_of(out, "HalfCheetah-v5", "AEQ-TD3")
 
 def test_unfinished_runs_are_left_out_and_the_cell_says_so(tmp_path, capsys):
     runs = tmp_path / "runs"
@@ -323,6 +362,7 @@ def with_versions(folder, *entries):
     saved["versions"] = [{"from_step": step, "torch": "2.13.0+cpu", "gymnasium": "1.4.0", "mujoco": mujoco,
                           "numpy": "2.4.6", "commit": commit} for step, mujoco, commit in entries]
     (folder / "args.json").write_text(json.dumps(saved))
+    return folder
 
 
 def test_a_cell_of_runs_under_other_library_versions_is_pooled_and_said(tmp_path, capsys):
@@ -347,6 +387,25 @@ def test_runs_under_one_set_of_library_versions_but_other_commits_raise_no_warni
         with_versions(write_run(runs, f"Hopper-v5__TD3__{seed}", [1.0] * 3, env_id="Hopper-v5", exp_name="TD3",
                                 seed=seed), (0, "4.1.0", commit))
     assert "versions" not in run_report(capsys, runs).err
+
+
+def test_a_cell_of_runs_made_on_other_machines_is_said_and_old_runs_without_a_machine_load(tmp_path, capsys):
+    # the same seed gives other numbers on another CPU or kernel set: a cell that pools them says so
+    runs = tmp_path / "runs"
+    for seed, cpu, capability in ((1, "AMD EPYC", "AVX2"), (2, "Intel(R) Xeon(R) Platinum", "AVX512"), (3, "", "")):
+        folder = with_versions(write_run(runs, f"Hopper-v5__TD3__{seed}", [1.0] * 3, env_id="Hopper-v5",
+                                         exp_name="TD3", seed=seed), (0, "4.1.0", "aaa"))
+        if cpu:  # seed 3: a run made before args.json recorded its machine
+            saved = json.loads((folder / "args.json").read_text())
+            saved["versions"][0] |= {"device": "cpu", "cpu": cpu, "cpu_capability": capability, "torch_threads": 1}
+            (folder / "args.json").write_text(json.dumps(saved))
+    out = run_report(capsys, runs)
+    assert row_of(out.out, "Hopper-v5", "TD3")
+    assert [line for line in out.err.splitlines() if "machines" in line] == [
+        "warning: Hopper-v5 TD3: its runs were made on different machines (cpu on AMD EPYC (AVX2, 1 torch thread) | "
+        "cpu on Intel(R) Xeon(R) Platinum (AVX512, 1 torch thread)); args.json's \"versions\" says which run used "
+        "which"]
+    assert "versions" not in out.err.replace("\"versions\"", "")  # one set of libraries: no libraries' warning
 
 
 @pytest.mark.parametrize("total, table", [(300_000, "Table 2, 300000: 3220.0 ± 566.0"),

@@ -302,6 +302,27 @@ def test_a_filesystem_without_file_locks_stops_a_run_in_one_line(td3, tmp_path, 
     assert not (tmp_path / "runs" / "r").exists()
 
 
+def test_a_lock_path_that_is_a_folder_or_cannot_be_opened_stops_a_run_in_one_line(td3, tmp_path, monkeypatch,
+                                                                                   capsys):
+    (tmp_path / "runs" / "r.lock").mkdir(parents=True)
+    assert main_in_process(td3, [*TINY_ARGS, "--run-name", "r"], tmp_path, monkeypatch) == 1
+    assert one_error_line(capsys) == ("error: the lock file runs/r.lock is a folder: remove it (it holds nothing a "
+                                      "run needs)")
+    (tmp_path / "runs" / "r.lock").rmdir()
+    opened = open
+
+    def not_permitted(path, *args, **kwargs):  # as a file of another user would be (root may open any)
+        if str(path).endswith(".lock"):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return opened(path, *args, **kwargs)
+
+    monkeypatch.setattr(run_folder, "open", not_permitted, raising=False)
+    assert main_in_process(td3, [*TINY_ARGS, "--run-name", "r"], tmp_path, monkeypatch) == 1
+    assert one_error_line(capsys) == ("error: cannot open the lock file runs/r.lock (Permission denied): make it "
+                                      "writable or remove it")
+    assert not (tmp_path / "runs" / "r").exists()
+
+
 # ------------------------------------------------------------------------------- sizes that cannot fit
 
 # far beyond any machine's memory, each with what comes before it in a run small enough to fit

@@ -967,6 +967,15 @@ def test_a_filesystem_without_file_locks_stops_the_sweep_in_one_line(tmp_path, m
     assert len(err.strip().splitlines()) == 1 and out == "" and not (ledger.RUNS / NAME).exists()
 
 
+def test_a_sweep_lock_path_that_is_a_folder_stops_the_sweep_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (ledger.LOGS / f"{NAME}.lock").mkdir(parents=True)
+    code, out, err = sweep_main([*TD3_ARGS, "--", *TINY_EXTRA[2:]], capsys)
+    assert (code, out) == (1, "") and not (ledger.RUNS / NAME).exists()
+    assert err.splitlines() == [f"error: the lock file runs/sweep/{NAME}.lock is a folder: remove it (it holds "
+                                "nothing a run needs)"]
+
+
 def test_two_sweeps_planning_at_once_submit_each_run_once(tmp_path, fake_slurm):
     """Both sweeps read the runs' earlier Slurm jobs (a slow sacct: 5 s) before either submits: each plans the
     runs as to be done. The first to plan holds the runs' locks, so the other leaves them alone."""
