@@ -21,7 +21,7 @@ from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
 from aeq_utils.device import choose_device
 from aeq_utils.instruments import Instruments
-from aeq_utils.kernels import ensemble_mlp
+from aeq_utils.kernels import ensemble_mlp, use_fused_where_it_matches
 from aeq_utils.runs import Run
 
 
@@ -156,12 +156,13 @@ def make_env(env_id, seed, video_folder=None):
 class Actor(nn.Module):
     """The tanh-squashed Gaussian policy. forward(obs) is its deterministic action, tanh of the mean, scaled."""
 
-    def __init__(self, obs_dim, act_dim, action_low, action_high):
+    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden_size=256):
         super().__init__()
-        self.fc1 = nn.Linear(obs_dim, 256)
-        self.fc2 = nn.Linear(256, 256)
-        self.fc_mean = nn.Linear(256, act_dim)
-        self.fc_logstd = nn.Linear(256, act_dim)
+        self.sizes = {"hidden_size": hidden_size}  # --save-model's file keeps them: the model rebuilds from it
+        self.fc1 = nn.Linear(obs_dim, hidden_size)
+        self.fc2 = nn.Linear(hidden_size, hidden_size)
+        self.fc_mean = nn.Linear(hidden_size, act_dim)
+        self.fc_logstd = nn.Linear(hidden_size, act_dim)
         low = torch.as_tensor(action_low, dtype=torch.float32)
         high = torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("action_scale", (high - low) / 2.0)
@@ -174,8 +175,7 @@ class Actor(nn.Module):
         return self.fc_mean(x), log_std
 
     def forward(self, x):
-        mean, _ = self.distribution(x)
-        return torch.tanh(mean) * self.action_scale + self.action_bias
+        return torch.tanh(self.distribution(x)[0]) * self.action_scale + self.action_bias
 
     def get_action(self, x, noise=None):
         """A reparameterised sample a ~ pi(.|s), its log-probability [B], and the deterministic action.
@@ -215,9 +215,9 @@ def default_target_entropy(env_id, action_low, action_high):
 
 
 # The stock critics' forward and backward, written out by hand in aeq_utils/kernels.py with fewer passes over the
-# activations (about 1.2x the critics' update on a CPU, docs/speed.md; equal to `CriticEnsemble.layers` below up to
-# float rounding, tests/test_ensemble.py). It only knows the stock architecture: set this to False when you change
-# `layers` (a LayerNorm, another activation), and autograd does the rest. Width and depth may change freely.
+# activations (about 1.2x the critics' update on a CPU, docs/speed.md). It knows only the stock net: set this to
+# False when you change `layers` (a LayerNorm, another activation) and autograd does the rest; a run that finds the
+# two differ at its start trains `layers` as written, with a warning. Width and depth may change freely.
 FUSED_CRITIC = True
 
 
@@ -230,6 +230,7 @@ class CriticEnsemble(nn.Module):
 
     def __init__(self, num_q, obs_dim, act_dim, hidden_sizes=(256, 256)):
         super().__init__()
+        self.sizes = {"num_q": num_q, "hidden_sizes": list(hidden_sizes)}  # kept with --save-model's file, as Actor's
         sizes = [obs_dim + act_dim, *hidden_sizes, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -498,9 +499,9 @@ def train(args: Args):
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQSAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
+    use_fused_where_it_matches(SCRIPT, agent.qf, agent.qf_target)  # else an edited `layers` would be ignored
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-    # bias.csv and familiarity.csv, if asked for
-    instruments = Instruments(args, run.dir, FreshEpisodeBiasMeter, alpha=args.bias_alpha)
+    instruments = Instruments(args, run.dir, FreshEpisodeBiasMeter, alpha=args.bias_alpha)  # bias.csv, familiarity.csv
     obs, _ = env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
 
@@ -533,8 +534,7 @@ def train(args: Args):
                 run.log_evaluation(global_step + 1, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
             instruments.maybe_record(global_step + 1, agent, rb, run)
             run.maybe_checkpoint(global_step + 1, obs)  # and stops the run after a SIGTERM
-        return run.finish({"actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(),
-                           "log_alpha": agent.log_alpha.detach().cpu()})
+        return run.finish({"actor": agent.actor, "qf": agent.qf, "log_alpha": agent.log_alpha})
 
 
 def main():

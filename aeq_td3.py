@@ -20,7 +20,7 @@ from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
 from aeq_utils.device import choose_device
 from aeq_utils.instruments import Instruments
-from aeq_utils.kernels import ensemble_mlp
+from aeq_utils.kernels import ensemble_mlp, use_fused_where_it_matches
 from aeq_utils.runs import Run
 from aeq_utils.sim_state import get_sim_state, sim_state_size
 
@@ -139,11 +139,12 @@ def make_env(env_id, seed, video_folder=None):
 
 
 class Actor(nn.Module):
-    def __init__(self, obs_dim, act_dim, action_low, action_high):
+    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden_size=256):
         super().__init__()
-        self.fc1 = nn.Linear(obs_dim, 256)
-        self.fc2 = nn.Linear(256, 256)
-        self.fc_mu = nn.Linear(256, act_dim)
+        self.sizes = {"hidden_size": hidden_size}  # --save-model's file keeps them: the model rebuilds from it
+        self.fc1 = nn.Linear(obs_dim, hidden_size)
+        self.fc2 = nn.Linear(hidden_size, hidden_size)
+        self.fc_mu = nn.Linear(hidden_size, act_dim)
         low = torch.as_tensor(action_low, dtype=torch.float32)
         high = torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("action_scale", (high - low) / 2.0)
@@ -156,9 +157,9 @@ class Actor(nn.Module):
 
 
 # The stock critics' forward and backward, written out by hand in aeq_utils/kernels.py with fewer passes over the
-# activations (about 1.2x the critics' update on a CPU, docs/speed.md; equal to `CriticEnsemble.layers` below up to
-# float rounding, tests/test_ensemble.py). It only knows the stock architecture: set this to False when you change
-# `layers` (a LayerNorm, another activation), and autograd does the rest. Width and depth may change freely.
+# activations (about 1.2x the critics' update on a CPU, docs/speed.md). It knows only the stock net: set this to
+# False when you change `layers` (a LayerNorm, another activation) and autograd does the rest; a run that finds the
+# two differ at its start trains `layers` as written, with a warning. Width and depth may change freely.
 FUSED_CRITIC = True
 
 
@@ -171,6 +172,7 @@ class CriticEnsemble(nn.Module):
 
     def __init__(self, num_q, obs_dim, act_dim, hidden_sizes=(256, 256)):
         super().__init__()
+        self.sizes = {"num_q": num_q, "hidden_sizes": list(hidden_sizes)}  # kept with --save-model's file, as Actor's
         sizes = [obs_dim + act_dim, *hidden_sizes, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -437,6 +439,7 @@ def train(args: Args):
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     agent = AEQTD3(args, obs_dim, act_dim, env.action_space.low, env.action_space.high, device)
+    use_fused_where_it_matches(SCRIPT, agent.qf, agent.qf_target)  # else an edited `layers` would be ignored
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device,
                       sim_state_dim=sim_state_size(env) if args.bias_eval_frequency else 0)
     instruments = Instruments(args, run.dir, RestoredStateBiasMeter)  # bias.csv and familiarity.csv, if asked for
@@ -470,7 +473,7 @@ def train(args: Args):
                 run.log_evaluation(global_step + 1, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
             instruments.maybe_record(global_step + 1, agent, rb, run)
             run.maybe_checkpoint(global_step + 1, obs)  # and stops the run after a SIGTERM
-        return run.finish({"actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()})
+        return run.finish({"actor": agent.actor, "qf": agent.qf})
 
 
 def main():

@@ -8,11 +8,11 @@ from collections import Counter
 
 from tqdm import tqdm
 
-from aeq_repro import jobs, live
+from aeq_repro import estimate, jobs, live
 from aeq_repro.ledger import FAILED, LOGS, Outcome
 from aeq_repro.plan import TO_RUN, State
 from aeq_utils.errors import EXIT_DISK_FULL, EXIT_REQUEUE, UsageError
-from aeq_utils.run_folder import error_lines
+from aeq_utils.run_folder import error_lines, warn
 
 RERUN_LATER = (Outcome.STOPPED, Outcome.INTERRUPTED, Outcome.BUSY)  # the same command again goes on with them
 
@@ -132,12 +132,24 @@ def run_plans(o, plans, not_run, extra, locks):
     todo, states = [p for p in plans if p.state in TO_RUN], Counter(p.state for p in plans)
     locks.release([p.run.name for p in plans if p not in todo])
     if o.dry_run:
+        threads = int(jobs.job_env(o)["OMP_NUM_THREADS"])
+        expected = estimate.estimate(plans, threads)
         for p in plans:
             print(f"# {p.state}: {p.run.name}" + (f": {p.note}" if p.note else ""))
             if p in todo:
                 print(jobs.display(p.command))
+                print(f"#   expected {estimate.seconds(expected[p.run.name][0])} ({expected[p.run.name][1]})")
         print(f"# {len(plans)} runs: " + ", ".join(f"{states[s]} {s.value}" for s in State)
               + (f" (a Slurm array of {len(todo)})" if o.executor == "slurm" and todo else ""))
+        if todo:
+            slots = o.jobs if o.executor == "local" else o.slurm.array_parallelism or len(todo)
+            at_once = f"--jobs {o.jobs}" if o.executor == "local" else f"{slots} at a time"
+            print(f"# expected wall time {estimate.seconds(estimate.makespan([t for t, _ in expected.values()], slots))}"
+                  f" with {at_once}: each configuration's steps measured here for about a second, with {threads} "
+                  f"torch thread{'s' if threads != 1 else ''} as each run gets, on the CPU; evaluations and bias "
+                  "measurements not counted")
+        for line in estimate.warnings(plans, o.checkpoint_frequency):
+            warn(line)
         return
     for p in plans:
         if p.state not in (*TO_RUN, State.DONE):

@@ -6,8 +6,17 @@ chain rule written out with fewer passes over the [N, B, hidden] activations, wh
 a CPU (benchmarks/speed.py): bias and ReLU in one in-place pass, ReLU's backward overwriting its gradient, the
 last layer's input gradient a broadcast product instead of a K = 1 matmul, and no gradient for `obs` or the
 weights unless asked for. Its gradients equal autograd's up to float rounding (tests/test_ensemble.py).
+`use_fused_where_it_matches` checks that at a run's start, so that an edited `layers` trains as written.
 """
+import copy
+
 import torch
+
+from aeq_utils.run_folder import warn
+
+# a comparison in float64 of quantities that meet fewer than 10,000 roundings each (a 3-layer MLP and its backward
+# on 9 rows): any real difference (another activation, a normalisation) is many orders above this
+MATCH_TOL = 10_000 * torch.finfo(torch.float64).eps
 
 
 def relu_backward_(grad, out):
@@ -72,3 +81,43 @@ def ensemble_mlp(obs, actions, weights, biases):
     """The N critics' Q(s, a) as [B, N], from the stacked parameters of exactly three layers."""
     (w1, w2, w3), (b1, b2, b3) = weights, biases
     return EnsembleMLP.apply(obs, actions, w1, b1, w2, b2, w3, b3).squeeze(-1).T  # [N, B, 1] -> [B, N]
+
+
+def fused_matches_layers(critic):
+    """Whether ensemble_mlp computes what `critic.layers` does: Q and the gradients of a weighted sum of it (inputs
+    and every parameter) on 9 seeded rows, in float64 on a copy of the critic (the critic, its gradients and the
+    global random state are left as they were), each within MATCH_TOL of its size."""
+    twin = copy.deepcopy(critic).to(torch.float64)
+    device, in_dim, num_q = twin.weights[0].device, twin.weights[0].shape[1], twin.weights[0].shape[0]
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(9, in_dim, generator=g, dtype=torch.float64).to(device)
+    upstream = torch.randn(9, num_q, generator=g, dtype=torch.float64).to(device)
+
+    def q_and_grads(fused):
+        twin.fused = fused
+        obs, actions = (part.clone().requires_grad_(True) for part in x.split([in_dim // 2, in_dim - in_dim // 2], 1))
+        q = twin(obs, actions)
+        if q.shape != upstream.shape:  # an edit that changed what forward returns
+            return q.detach(), ()
+        grads = torch.autograd.grad((q * upstream).sum(), [obs, actions, *twin.parameters()], allow_unused=True)
+        return q.detach(), grads
+
+    def same(a, b):  # None: a parameter that one path does not use
+        if a is None or b is None:
+            return a is b
+        return a.shape == b.shape and torch.allclose(a, b, rtol=MATCH_TOL, atol=MATCH_TOL * float(b.abs().max()))
+
+    (q_fused, fused_grads), (q, grads) = q_and_grads(True), q_and_grads(False)
+    return same(q_fused, q) and len(fused_grads) == len(grads) and all(map(same, fused_grads, grads))
+
+
+def use_fused_where_it_matches(script, *critics):
+    """Leaves the fused kernel on for `critics` (one architecture: an ensemble and its target) where it computes
+    what their readable `layers` does; otherwise turns it off, so that the run trains `layers` as written, and says
+    so in one line. Costs milliseconds at a run's start and changes no number of a stock run."""
+    if critics[0].fused and not fused_matches_layers(critics[0]):
+        warn(f"CriticEnsemble.layers in {script}.py no longer computes what the fused kernel does (it knows only the "
+             "stock two-layer ReLU net), so this run trains layers as written, through autograd (slower on a CPU); "
+             "set FUSED_CRITIC = False there to say so")
+        for critic in critics:
+            critic.fused = False

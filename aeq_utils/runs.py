@@ -220,8 +220,9 @@ class Run:
             raise Stopped(step, stopping, Stop.resume)
 
     def finish(self, model):
-        """The paper's final score, the mean of the last 10 evaluations; `model` (state dicts) goes into
-        --save-model's file. final.json, written last, marks the run done."""
+        """The paper's final score, the mean of the last 10 evaluations; `model` ({name: a network or a tensor})
+        goes into --save-model's file, each network's state dict with its constructor's sizes (`sizes`), so that
+        it rebuilds from the file alone. final.json, written last, marks the run done."""
         args = self.args
         self.check_finite(args.total_timesteps)
         final_score = folder.score(row[1] for row in self.eval_rows)
@@ -231,7 +232,10 @@ class Run:
               f"{folder.score_steps(row[0] for row in self.eval_rows)}): {final_score:.2f}")
         if args.save_model:
             model_path = self.dir / folder.model_file(args.exp_name)
-            saved = {"args": asdict(args), **to_device(model, "cpu")}  # loads on a machine without a GPU too
+            state = {k: part.state_dict() if isinstance(part, torch.nn.Module) else part.detach()
+                     for k, part in model.items()}
+            sizes = {k: part.sizes for k, part in model.items() if isinstance(part, torch.nn.Module)}
+            saved = {"args": asdict(args), **to_device(state, "cpu"), "sizes": sizes}  # loads without a GPU too
             folder.write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
             print(f"model saved to {model_path}")
         folder.write_final(self.dir, final_score, args.total_timesteps, time.time() - self.start_time)

@@ -415,11 +415,11 @@ class Runner:
     ReplayBuffer and step_env it runs (aeq_td3 or aeq_sac, or an older revision's); `agent_class` its ensemble
     agent or a loop baseline; `fields` the Args beside num_q, seed and buffer_size."""
 
-    def __init__(self, script, agent_class, num_q, device, seed, prefill, buffer_size, **fields):
+    def __init__(self, script, agent_class, num_q, device, seed, prefill, buffer_size, env_id=ENV_ID, **fields):
         self.device = device
-        self.args = script.Args(num_q=num_q, seed=seed, buffer_size=buffer_size, **fields)
+        self.args = script.Args(num_q=num_q, seed=seed, buffer_size=buffer_size, env_id=env_id, **fields)
         torch.manual_seed(seed)
-        self.env = script.make_env(ENV_ID, seed)()
+        self.env = script.make_env(env_id, seed)()
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
         low, high = self.env.action_space.low, self.env.action_space.high
@@ -427,8 +427,10 @@ class Runner:
         self.rb = script.ReplayBuffer(buffer_size, obs_dim, act_dim, device)
         self.step_env = script.step_env
         self.obs, _ = self.env.reset(seed=seed)
+        start = clock()
         for _ in range(prefill):  # uniformly random actions, as before learning_starts
             self.obs, _ = self.step_env(self.env, self.obs, self.env.action_space.sample(), self.rb)
+        self.random_step_s = (clock() - start) / max(prefill, 1)  # a step before learning starts
 
     def run(self, steps):
         """`steps` learning-phase environment steps of the script's train loop (act, env step, learn), minus
@@ -449,9 +451,10 @@ class TD3Runner(Runner):
     `impl` "ensemble" runs the script's AEQTD3 (with compile_mode, its updates under torch.compile), "loop"
     LoopAEQTD3."""
 
-    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3):
+    def __init__(self, impl, num_q, q_target, device, seed, prefill, buffer_size, compile_mode=None, script=aeq_td3,
+                 **fields):
         super().__init__(script, script.AEQTD3 if impl == "ensemble" else LoopAEQTD3, num_q, device, seed, prefill,
-                         buffer_size, q_target=q_target)
+                         buffer_size, q_target=q_target, **fields)
         if compile_mode:
             for update in ("update_critics", "update_actor", "update_targets"):
                 setattr(self.agent, update, torch.compile(getattr(self.agent, update), mode=compile_mode))
@@ -474,11 +477,13 @@ class TD3Runner(Runner):
 
 class SACRunner(Runner):
     """aeq_sac.train's learning phase: an action sampled from the policy; after each environment step its G
-    updates (sac_learning_step). `impl` "ensemble" runs the script's AEQSAC, "loop" LoopAEQSAC."""
+    updates (sac_learning_step). `impl` "ensemble" runs the script's AEQSAC, "loop" LoopAEQSAC. The policy is
+    updated once per step (policy_frequency = G) unless `fields` say otherwise."""
 
-    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac):
+    def __init__(self, impl, num_q, utd_ratio, device, seed, prefill, buffer_size, script=aeq_sac, **fields):
+        fields.setdefault("policy_frequency", utd_ratio)
         super().__init__(script, script.AEQSAC if impl == "ensemble" else LoopAEQSAC, num_q, device, seed, prefill,
-                         buffer_size, utd_ratio=utd_ratio, policy_frequency=utd_ratio)
+                         buffer_size, utd_ratio=utd_ratio, **fields)
 
     def act(self, obs):
         return self.agent.actor.get_action(obs)[0][0].cpu().numpy()
@@ -486,6 +491,10 @@ class SACRunner(Runner):
     def learn(self):
         args = self.args
         sac_learning_step(self.agent, self.rb, args.batch_size, args.utd_ratio, args.policy_frequency)
+
+
+# each script's runner and the Args fields it takes after num_q (aeq_repro/estimate.py measures a sweep's runs so)
+RUNNERS = {"aeq_td3": (TD3Runner, ("q_target",)), "aeq_sac": (SACRunner, ("utd_ratio",))}
 
 
 def matmul_flops(fn):

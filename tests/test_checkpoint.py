@@ -189,7 +189,9 @@ def test_resumed_run_matches_the_uninterrupted_run(runs, script_name):
     assert (run / "evaluations.csv").read_bytes() == (ref / "evaluations.csv").read_bytes()
     model = f"{script_name}.cleanrl_model"
     a, b = (torch.load(d / model, map_location="cpu", weights_only=True) for d in (ref, run))
-    assert_equal_tensors({k: v for k, v in a.items() if k != "args"}, {k: v for k, v in b.items() if k != "args"})
+    assert a["sizes"] == b["sizes"]
+    assert_equal_tensors({k: v for k, v in a.items() if k not in ("args", "sizes")},
+                         {k: v for k, v in b.items() if k not in ("args", "sizes")})
     final_ref, final_run = final(ref), final(run)
     assert final_run["global_step"] == TOTAL and final_run["final_score"] == final_ref["final_score"]
     assert json.loads((run / "args.json").read_text())["args"]["total_timesteps"] == TOTAL

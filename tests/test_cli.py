@@ -184,7 +184,9 @@ def test_same_seed_reproduces_and_other_seed_differs(runs, run_args):
     model_a, model_b = (torch.load(next(runs[k][1].glob("*.cleanrl_model")), weights_only=True)
                         for k in "ab")
     assert model_a.keys() == model_b.keys()
-    for name in model_a.keys() - {"args"}:
+    assert model_a["sizes"] == model_b["sizes"] == {"actor": {"hidden_size": 256},
+                                                    "qf": {"num_q": 3, "hidden_sizes": [256, 256]}}
+    for name in model_a.keys() - {"args", "sizes"}:
         a_state, b_state = model_a[name], model_b[name]
         if isinstance(a_state, torch.Tensor):  # SAC's log_alpha
             a_state, b_state = {"": a_state}, {"": b_state}
@@ -203,9 +205,9 @@ def test_saved_model_loads_into_actor_and_critics(runs, algo):
     assert args["seed"] == 1 and args["num_q"] == 3 and args["env_id"] == "Hopper-v5"
     env = algo.make_env(args["env_id"], 0)()
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = algo.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high)
+    actor = algo.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high, **ckpt["sizes"]["actor"])
     actor.load_state_dict(ckpt["actor"])
-    qf = algo.CriticEnsemble(args["num_q"], obs_dim, act_dim)
+    qf = algo.CriticEnsemble(obs_dim=obs_dim, act_dim=act_dim, **ckpt["sizes"]["qf"])
     qf.load_state_dict(ckpt["qf"])
     env.reset(seed=0)
     returns, lengths = algo.evaluate(actor, env, 1, "cpu")

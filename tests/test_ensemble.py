@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from aeq_utils import kernels
 
@@ -107,6 +108,59 @@ def test_readable_forward_is_what_the_fused_kernel_computes(algo, hidden_sizes):
         torch.testing.assert_close(q_fused, q, rtol=F64_TOL, atol=F64_TOL)
         for g_fused, g in zip(grads_fused, grads):
             torch.testing.assert_close(g_fused, g, rtol=F64_TOL, atol=F64_TOL)
+
+
+def layer_normed(self, x):
+    """CriticEnsemble.layers as a student edits it: a LayerNorm after each hidden layer's ReLU."""
+    h = x
+    for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+        h = torch.matmul(h, w) + b
+        if k < len(self.weights) - 1:
+            h = F.layer_norm(F.relu(h), h.shape[-1:])
+    return h
+
+
+@pytest.mark.parametrize("hidden_sizes", [(256, 256), (128, 128), (7, 5)])
+def test_the_run_start_check_finds_the_stock_layers_and_the_kernel_alike(algo, hidden_sizes):
+    ens = algo.CriticEnsemble(10, 11, 3, hidden_sizes=hidden_sizes)
+    before = copy.deepcopy(ens.state_dict())
+    state = torch.get_rng_state()
+    assert kernels.fused_matches_layers(ens)
+    assert torch.equal(torch.get_rng_state(), state)  # no global draw: a stock run's numbers stay as they were
+    assert all(torch.equal(v, before[k]) for k, v in ens.state_dict().items())
+    assert all(p.grad is None for p in ens.parameters())
+
+
+def test_the_run_start_check_finds_an_edited_layers_and_turns_the_kernel_off_in_one_line(algo, monkeypatch,
+                                                                                       capsys):
+    monkeypatch.setattr(algo.CriticEnsemble, "layers", layer_normed)
+    qf, qf_target = algo.CriticEnsemble(10, 11, 3), algo.CriticEnsemble(10, 11, 3)
+    assert qf.fused and not kernels.fused_matches_layers(qf)
+    kernels.use_fused_where_it_matches(algo.SCRIPT, qf, qf_target)
+    assert not qf.fused and not qf_target.fused
+    assert capsys.readouterr().err == (
+        f"warning: CriticEnsemble.layers in {algo.SCRIPT}.py no longer computes what the fused kernel does (it "
+        "knows only the stock two-layer ReLU net), so this run trains layers as written, through autograd (slower "
+        "on a CPU); set FUSED_CRITIC = False there to say so\n")
+
+
+def test_a_run_with_an_edited_layers_and_the_kernel_left_on_trains_layers_as_written(algo, script_name, tmp_path,
+                                                                                     monkeypatch):
+    """The student's edit with FUSED_CRITIC left on trains what FUSED_CRITIC = False trains, to the byte."""
+    from conftest import run_main, tiny_args_for
+
+    monkeypatch.setattr(algo.CriticEnsemble, "layers", layer_normed)
+    runs = {}
+    for fused in (True, False):
+        monkeypatch.setattr(algo, "FUSED_CRITIC", fused)
+        (tmp_path / str(fused)).mkdir()
+        proc = run_main(algo, tiny_args_for(script_name, "--run-name", "r"), tmp_path / str(fused))
+        assert proc.returncode == 0, proc.stderr
+        runs[fused] = proc, (tmp_path / str(fused) / "runs" / "r" / "evaluations.csv").read_bytes()
+    assert runs[True][1] == runs[False][1]
+    assert [line for line in runs[True][0].stderr.splitlines() if "FUSED_CRITIC" in line] == [
+        line for line in runs[True][0].stderr.splitlines() if line.startswith("warning: CriticEnsemble.layers")]
+    assert "FUSED_CRITIC" in runs[True][0].stderr and "FUSED_CRITIC" not in runs[False][0].stderr
 
 
 def test_critics_are_independent_at_init(algo):

@@ -125,21 +125,37 @@ def test_the_readmes_short_command_is_short_and_its_flags_are_valid():
         assert all(f"`--{name.replace('_', '-')}`" in readme for name in SHORT_FLAGS[script])
 
 
+def docs_loading_snippet(run_dir, cwd):
+    """docs/aeq_td3.md's loading snippet as written, its two paths set, run in a new Python in `cwd`."""
+    page = (ROOT / "docs" / "aeq_td3.md").read_text()
+    snippet = re.search(r"## Loading a saved model.*?```python\n(.*?)```", page, re.S).group(1)
+    snippet, n = re.subn(r'^REPO = ".*?"', f"REPO = {str(ROOT)!r}", snippet, flags=re.M)
+    snippet, m = re.subn(r'^RUN_DIR = ".*?"', f"RUN_DIR = {str(run_dir)!r}", snippet, flags=re.M)
+    assert n == m == 1, "the snippet's two paths to set are gone"
+    cwd.mkdir()
+    env = {k: v for k, v in subprocess_env().items() if k != "PYTHONPATH"}
+    return subprocess.run([sys.executable, "-c", snippet + "\nprint(qf.sizes, actor.sizes)"], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
 def test_the_docs_loading_snippet_loads_a_sweeps_model_from_another_folder(tmp_path, monkeypatch, capsys):
     # a sweep names the file after its row (--exp-name AEQ-TD3), not after the script
     args = tiny_args_for("aeq_td3", "--exp-name", "AEQ-TD3", "--run-name", "swept", "--save-model")
     assert main_in_process(aeq_td3, args, tmp_path, monkeypatch, capsys).returncode == 0
     assert (tmp_path / "runs" / "swept" / "AEQ-TD3.cleanrl_model").is_file()
-    page = (ROOT / "docs" / "aeq_td3.md").read_text()
-    snippet = re.search(r"## Loading a saved model.*?```python\n(.*?)```", page, re.S).group(1)
-    snippet, n = re.subn(r'^REPO = ".*?"', f"REPO = {str(ROOT)!r}", snippet, flags=re.M)
-    snippet, m = re.subn(r'^RUN_DIR = ".*?"', f"RUN_DIR = {str(tmp_path / 'runs' / 'swept')!r}", snippet, flags=re.M)
-    assert n == m == 1, "the snippet's two paths to set are gone"
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
-    env = {k: v for k, v in subprocess_env().items() if k != "PYTHONPATH"}
-    proc = subprocess.run([sys.executable, "-c", snippet], cwd=elsewhere, env=env, capture_output=True, text=True,
-                          timeout=120)
+    proc = docs_loading_snippet(tmp_path / "runs" / "swept", tmp_path / "elsewhere")
     assert proc.returncode == 0, proc.stderr
-    mean, std = map(float, proc.stdout.split())
+    mean, std = map(float, proc.stdout.splitlines()[0].split())
     assert math.isfinite(mean) and std >= 0
+
+
+def test_a_model_of_a_changed_width_reloads_from_its_own_file(tmp_path, monkeypatch, capsys):
+    """A student's 128-wide critic (and 64-wide actor), saved with --save-model, loads with the docs' snippet into
+    the stock file, whose defaults are 256: the sizes go with the model."""
+    monkeypatch.setattr(aeq_td3.CriticEnsemble.__init__, "__defaults__", ((128, 128),))
+    monkeypatch.setattr(aeq_td3.Actor.__init__, "__defaults__", (64,))
+    args = tiny_args_for("aeq_td3", "--run-name", "narrow", "--save-model")
+    assert main_in_process(aeq_td3, args, tmp_path, monkeypatch, capsys).returncode == 0
+    proc = docs_loading_snippet(tmp_path / "runs" / "narrow", tmp_path / "elsewhere")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[1] == "{'num_q': 3, 'hidden_sizes': [128, 128]} {'hidden_size': 64}"

@@ -1049,3 +1049,66 @@ def test_the_help_says_the_budget_goes_after_the_double_dash(capsys):
     assert code == 0 and "The budget and the scripts' other flags go after --, to every run" in " ".join(out.split())
     assert "--slurm.timeout-min" in out and "AEQ-TD3-bb0.5-bs0.7" in out  # Hydra's names; the rows
     assert "--wait, --no-wait" in out and "--no-no-wait" not in out
+
+
+# ------------------------------------------------------------------------------- what a dry run says it will cost
+
+def test_a_dry_run_gives_each_runs_expected_time_from_its_steps_left_and_the_total_for_its_jobs(tmp_path,
+                                                                                                monkeypatch, capsys):
+    """Each configuration measured once (both seeds of TD3 share one), each run's time its random steps and
+    learning steps at the measured rates; a resumed run counts only the steps after its checkpoint."""
+    import torch
+
+    monkeypatch.chdir(tmp_path)
+    measured = []
+
+    def step_times(planned, threads):
+        measured.append((planned.seed, threads))
+        return 0.001, 0.1  # s per random step, per learning step
+
+    monkeypatch.setattr(execute.estimate, "step_times", step_times)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    argv = ["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "TD3", "AEQ-TD3-N2", "--seeds", "1",
+            "2", "--jobs", "2", "--checkpoint-frequency", "100", "--dry-run", "--", "--total-timesteps", "3000",
+            "--learning-starts", "1000", "--eval-frequency", "300"]
+    (tmp_path / "runs" / "Hopper-v5__TD3__2").mkdir(parents=True)  # stopped at step 2000 of 3000
+    run_folder.write_args(tmp_path / "runs" / "Hopper-v5__TD3__2", "aeq_td3", dataclasses.asdict(
+        plan_of(argv[:-1] + ["300"])["Hopper-v5__TD3__2"].planned), [], None)
+    torch.save({"global_step": 2000}, tmp_path / "runs" / "Hopper-v5__TD3__2" / "checkpoint.pt")
+    code, out, err = sweep_main(argv, capsys)
+    assert code == 0 and err == "", err
+    assert measured == [(1, 1), (1, 1)]  # one measurement per configuration, with the thread each job gets
+    lines = out.splitlines()
+    new = "#   expected 0:03:21 (1000 random steps at 1.00 ms, 2000 learning steps at 100.0 ms)"  # 1 s + 200 s
+    assert lines[lines.index("# new: Hopper-v5__TD3__1") + 2] == new
+    assert lines[lines.index("# resume: Hopper-v5__TD3__2: at step 2000 of 3000") + 2] == (
+        "#   expected 0:01:40 (0 random steps at 1.00 ms, 1000 learning steps at 100.0 ms)")
+    # four runs of 201, 100, 201 and 201 s in order on 2 slots: 201 | 100 + 201, then 201 after the first
+    assert lines[-1].startswith("# expected wall time 0:06:42 with --jobs 2: each configuration's steps measured "
+                                "here for about a second, with 1 torch thread as each run gets")
+    assert estimate_makespan([5, 1, 1, 1], 2) == 5 and estimate_makespan([1, 2, 3], 1) == 6
+
+
+def estimate_makespan(durations, slots):
+    return execute.estimate.makespan(durations, slots)
+
+
+def test_a_dry_run_warns_of_no_checkpoint_before_the_end_and_too_few_evaluations(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(execute.estimate, "step_times", lambda planned, threads: (0.001, 0.01))
+    code, out, err = sweep_main([*TD3_ARGS, "--dry-run", "--", *SMALL[:2], "--total-timesteps", "20000"], capsys)
+    assert code == 0 and err.splitlines() == [  # the sweep's default --checkpoint-frequency, the script's eval's
+        "warning: --checkpoint-frequency 50000 is not below the budget of 1 run(s) (--total-timesteps 20000): they "
+        "write no checkpoint before their end, so a stop loses them whole",
+        "warning: --eval-frequency 5000 gives 4 evaluations in 20000 steps, and the score averages the last 10: "
+        "--eval-frequency 2000 or less gives 10"]
+    code, out, err = sweep_main([*TD3_ARGS, "--checkpoint-frequency", "100", "--dry-run", "--", *SMALL,
+                                 "--total-timesteps", "1000"], capsys)
+    assert code == 0 and err == ""  # 10 evaluations, checkpoints every 100 steps
+
+
+def test_a_configurations_step_times_are_measured_with_the_scripts_own_objects():
+    """The real measurement, on the tiny sizes: positive times, the learning step the dearer."""
+    args = plan_of([*TD3_ARGS, "--", *TINY_EXTRA])[NAME].planned
+    random_s, learning_s = execute.estimate.step_times(args, threads=1)
+    assert 0 < random_s < learning_s
