@@ -67,18 +67,29 @@ PENALTY = [(label, lambda run, tag=tag: run.optional.get("scalars", {}).get(tag)
 BIAS_FILES = {"aeq_td3": ("fig6_bias_td3.png", "Fig. 6"), "aeq_sac": ("fig7_bias_sac.png", "Fig. 7")}
 
 
+def machines_of(g):
+    return " / ".join(sorted({m for r in g.counted for m in r.machines})) or "machine not recorded"
+
+
 def draw_bands(ax, groups, curve):
     """One line per group: the mean of curve(run) over its counted runs that have one, with a ± sd band; a row
-    name's configurations get "-", "--", ... in label order."""
+    name's configurations get "-", "--", ... in label order. Where a panel's lines differ in N or in the machine
+    that made them (args.json's "versions"), each label says its own."""
     styles = {id(g): LINE_STYLES[k % len(LINE_STYLES)] for row in by_row(groups) for k, g in enumerate(row)}
-    for g in groups:
-        data = [c for c in map(curve, g.counted) if c is not None]
-        if data:
-            x, mean, std = mean_std_curve(data)
-            color = row_color(g.exp_name)
-            ax.plot(x, mean, color=color, linestyle=styles[id(g)],
-                    label=f"{g.label} ({len(data)} seed{'s' if len(data) > 1 else ''})")
-            ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+    drawn = [(g, data) for g in groups if (data := [c for c in map(curve, g.counted) if c is not None])]
+    mixed_n = len({g.config.get("num_q") for g, _ in drawn}) > 1
+    mixed_machines = len({machines_of(g) for g, _ in drawn}) > 1
+    for g, data in drawn:
+        x, mean, std = mean_std_curve(data)
+        color = row_color(g.exp_name)
+        details = []
+        if mixed_n:
+            details.append(f"N = {g.config.get('num_q')}")
+        if mixed_machines:
+            details.append(machines_of(g))
+        details.append(f"{len(data)} seed{'s' if len(data) > 1 else ''}")
+        ax.plot(x, mean, color=color, linestyle=styles[id(g)], label=f"{g.label} ({', '.join(details)})")
+        ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
 
 
 def finish(ax, ylabel, zero_line=False, legend=True):

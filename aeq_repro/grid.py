@@ -41,7 +41,7 @@ VARIANTS = {
     "TD3-Mean-10": Variant("aeq_td3.py", ("--q-target", "mean"), "#e377c2"),
     "TD3-REDQ-10": Variant("aeq_td3.py", ("--q-target", "redq", "--num-min", "2"), "#7f7f7f"),
     "AEQ-TD3-RF": Variant("aeq_td3.py", ("--q-target", "rf"), "#bcbd22"),
-    "AEQ-TD3-NF": Variant("aeq_td3.py", ("--q-target", "nf"), "#17becf"),
+    "AEQ-TD3-NF": Variant("aeq_td3.py", ("--q-target", "nf"), "#e6ab02"),  # gold: apart from TD3's blue
     # Fig. 8: one of beta_b, beta_s varied from 0.5, the other at 0.5 (0.5, 0.5 is AEQ-TD3 itself); darker for
     # smaller values, beta_b's in purples, beta_s's in greens
     "AEQ-TD3-bb0.1-bs0.5": fig8("0.1", "0.5", "#3f007d"),

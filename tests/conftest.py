@@ -23,6 +23,15 @@ import torch
 torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def pytest_collection_modifyitems(items):
+    """Each test file is one xdist group (pytest.ini's --dist loadgroup): its tests run on one worker, where its
+    module fixtures are made once; a file that sets SPREAD_OVER_WORKERS (the learning checks) has its tests
+    spread over the workers instead."""
+    for item in items:
+        if not getattr(item.module, "SPREAD_OVER_WORKERS", False):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
 SCRIPTS = ["aeq_td3", "aeq_sac"]
 TD3_SCRIPT = "aeq_td3"
 

@@ -7,6 +7,8 @@ import pytest
 import aeq_sac
 import aeq_td3
 
+SPREAD_OVER_WORKERS = True  # each check is a run of minutes that shares nothing: one at a time on each worker
+
 # (module, env, steps, learning_starts, eval_frequency, threshold on the final score, variant flags):
 # Pendulum-v1 counts as solved near -150 (a random policy scores about -1200), InvertedPendulum-v5 at its
 # maximum, 1000. AEQ-SAC runs with UTD 2 instead of the paper's 20 so that the check fits in minutes on 2 cores.

@@ -460,6 +460,25 @@ def write_bias(folder):
     write_csv(folder / "bias.csv", ["global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_std",
                                     "normalized_bias_mean", "normalized_bias_std"],
               [[s, 1.0, 0.5, 0.5, 0.1, 0.1, 0.01] for s in (5000, 10000, 15000)])
+    return folder
+
+
+def test_a_panel_that_mixes_ensemble_sizes_or_machines_says_each_lines_own(tmp_path, capsys, monkeypatch):
+    """Fig. 6's Hopper panel held N = 2 and N = 10 rows without a word: a line's label names its N where its panel
+    mixes them, and its machine where the panel's runs were made on different ones."""
+    runs = tmp_path / "runs"
+    for row, num_q, cpu in (("AEQ-TD3", 10, "AMD EPYC"), ("TD3", 2, "Intel(R) Xeon(R) Platinum")):
+        folder = write_bias(write_run(runs, f"Hopper-v5__{row}__1", [1.0] * 3, env_id="Hopper-v5", exp_name=row,
+                                      num_q=num_q))
+        with_versions(folder, (0, "4.1.0", "aaa"))
+        saved = json.loads((folder / "args.json").read_text())
+        saved["versions"][0] |= {"device": "cpu", "cpu": cpu, "cpu_capability": "AVX2", "torch_threads": 1}
+        (folder / "args.json").write_text(json.dumps(saved))
+    seen = spy_figures(monkeypatch)
+    run_report(capsys, runs, "--out", tmp_path / "out")
+    assert {label for label, _, _ in seen["fig6_bias_td3.png"][0]} == {
+        "AEQ-TD3 (N = 10, cpu on AMD EPYC (AVX2, 1 torch thread), 1 seed)",
+        "TD3 (N = 2, cpu on Intel(R) Xeon(R) Platinum (AVX2, 1 torch thread), 1 seed)"}
 
 
 def test_each_table_and_figure_gets_its_own_file_with_fixed_colours(tmp_path, capsys, monkeypatch):
