@@ -66,6 +66,31 @@ MUTANTS = {
     "a resume under other versions recorded as if nothing changed": (
         "aeq_utils/run_folder.py", "if before == now:", "if True:",
         ["tests/test_checkpoint.py::test_a_resume_under_other_library_versions_warns_and_records_them"]),
+    "the report keeps the oldest try of a seed": (
+        "aeq_repro/runs.py", "max(range(len(countable)), key=times.__getitem__)",
+        "min(range(len(countable)), key=times.__getitem__)",
+        ["tests/test_report.py::test_a_seed_tried_twice_reports_the_newest_try_in_one_warning_and_strict_refuses"]),
+    "a crashed newer try kept over the finished older one": (
+        "aeq_repro/runs.py", "countable = [r for r in tries if include_unfinished or r.finished] or tries",
+        "countable = tries",
+        ["tests/test_report.py::test_a_crashed_newer_try_leaves_the_finished_older_one_in_its_row"]),
+    "a non-finite return averaged into its cell": (
+        "aeq_repro/runs.py", "if len(nonfinite):", "if False:",
+        ["tests/test_report.py::test_a_non_finite_return_leaves_its_run_out_of_its_cell_and_the_figures"]),
+    "no warning for a cell of runs on two machines": (
+        "aeq_repro/runs.py", "if len(machines) > 1:", "if False:",
+        ["tests/test_report.py::"
+         "test_a_cell_of_runs_made_on_other_machines_is_said_and_old_runs_without_a_machine_load"]),
+    "an edited layers left to the fused kernel": (
+        "aeq_utils/kernels.py", "if critics[0].fused and not fused_matches_layers(critics[0]):", "if False:",
+        ["tests/test_ensemble.py::test_a_run_with_an_edited_layers_and_the_kernel_left_on_trains_layers_as_written"]),
+    "a saved model without its sizes": (
+        "aeq_utils/runs.py", '"sizes": sizes}', '"sizes": {}}',
+        ["tests/test_newcomer.py::test_a_model_of_a_changed_width_reloads_from_its_own_file"]),
+    "the dry run's learning steps at the random phase's rate": (
+        "aeq_repro/estimate.py", "random * random_s + learning * learning_s", "(random + learning) * random_s",
+        ["tests/test_sweep.py::"
+         "test_a_dry_run_gives_each_runs_expected_time_from_its_steps_left_and_the_total_for_its_jobs"]),
 }
 
 
