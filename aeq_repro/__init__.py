@@ -8,5 +8,6 @@ read and the scripts write is aeq_utils/run_folder.py's.
 - jobs: the job that runs a script (submitit) under its folder's lock and returns its Attempt; the executors
 - cli: the sweep's command line and its planning
 - execute: running the plan locally or on Slurm, following the jobs, the progress lines, the summary, the exit code
+- estimate: what a dry run says the runs will cost here (each configuration measured briefly), and its warnings
 - runs, tables, figures: the report's loading and grouping, scores and tables, figures (no torch)
 """

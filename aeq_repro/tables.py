@@ -32,12 +32,18 @@ def paper_results():
 
 def paper_cell(paper, env_id, exp_name, steps):
     """The paper's (table, steps, mean, std) for the row: the variant's paper row and table where grid.VARIANTS
-    names them (SAC-2M is Table 1's SAC), else the table closest in steps (SAC is a row of Tables 1 and 2 on
-    Walker2d and Ant). Paper envs are -v2, ours -v5: matched by the name without its version."""
+    names them (SAC-2M is Table 1's SAC), else the table closest in steps of those that have the row (SAC is a
+    row of Tables 1 and 2), and None where that table has no cell for the env (a 10k-step SAC on Hopper is Table
+    2's row, which has no Hopper: Table 1's 2M-step Hopper cell is no reference for it). Paper envs are -v2, ours
+    -v5: matched by the name without its version."""
     variant = VARIANTS.get(exp_name)
-    rows = paper.get((env_id.split("-")[0], variant.paper if variant and variant.paper else exp_name), [])
-    rows = [r for r in rows if variant is None or variant.table is None or r[0] == variant.table]
-    return min(rows, key=lambda row: abs(row[1] - steps)) if rows else None
+    row = variant.paper if variant and variant.paper else exp_name
+    tables = [r for (_, name), rows in paper.items() if name == row for r in rows
+              if variant is None or variant.table is None or r[0] == variant.table]
+    if not tables:
+        return None
+    table = min(tables, key=lambda r: abs(r[1] - steps))[0]
+    return next((r for r in paper.get((env_id.split("-")[0], row), []) if r[0] == table), None)
 
 
 def iqm_with_ci(scores):
@@ -96,7 +102,8 @@ def unfinished_note(c):
 
 def markdown_table(cells):
     lines = [f"| env | row | seeds | steps | score (mean ± sample sd) | IQM [95% bootstrap CI; the seeds' range below "
-             f"{MIN_SEEDS_FOR_INTERVAL} seeds] | paper (table, steps: mean ± std) |", "|---|---|---|---|---|---|---|"]
+             f"{MIN_SEEDS_FOR_INTERVAL} seeds] | paper, on its -v2 task (table, steps: mean ± std) |",
+             "|---|---|---|---|---|---|---|"]
     for c in cells:
         counted = [r["score"] for r in c["runs"] if r["counted"]]
         score = iqm = f"{c['score_mean']:.1f} (one seed)" if counted else "-"  # the IQM of one score is the score

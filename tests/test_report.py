@@ -417,6 +417,19 @@ def test_sac_is_matched_to_the_table_with_the_closest_step_count(tmp_path, capsy
     assert table in run_report(capsys, runs).out
 
 
+def test_a_short_sac_row_on_a_task_table_2_lacks_has_no_paper_cell(tmp_path, capsys):
+    """Table 2's SAC at 10k steps on Hopper: the closest table in steps, Table 2, has no Hopper cell, and Table 1's
+    2M-step one is no reference for it."""
+    runs = tmp_path / "runs"
+    write_run(runs, "Hopper-v5__SAC__1", [1.0] * 3, env_id="Hopper-v5", exp_name="SAC", total_timesteps=10_000,
+              eval_frequency=500, script="aeq_sac")
+    assert row_of(run_report(capsys, runs).out, "Hopper-v5", "SAC").endswith("| - |")
+    shutil.rmtree(runs)
+    write_run(runs, "Hopper-v5__SAC__1", [1.0] * 3, env_id="Hopper-v5", exp_name="SAC", total_timesteps=2_000_000,
+              eval_frequency=500_000, script="aeq_sac")  # at 2M steps it is Table 1's row
+    assert "Table 1, 2000000" in row_of(run_report(capsys, runs).out, "Hopper-v5", "SAC")
+
+
 def test_a_budget_suffix_names_the_papers_row_at_that_budget(tmp_path, capsys):
     """scripts/sweep.py names Table 1's SAC SAC-2M (its folders would collide with Table 2's SAC otherwise)."""
     runs = tmp_path / "runs"
