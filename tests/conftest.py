@@ -26,12 +26,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def pytest_collection_modifyitems(items):
-    """Each test file is one xdist group (pytest.ini's --dist loadgroup): its tests run on one worker, where its
-    module fixtures are made once; a file that sets SPREAD_OVER_WORKERS (the learning checks) has its tests
-    spread over the workers instead."""
+    """xdist groups (pytest.ini's --dist loadgroup): a test file's tests of one script (the `script_name`
+    parameter), and its tests of none, each run on one worker, where the module fixtures they share are made
+    once (those of one script are made per script anyway, so the two scripts' halves of a file may go to two
+    workers); a file that sets SPREAD_OVER_WORKERS (the learning checks) has its tests spread one by one."""
     for item in items:
         if not getattr(item.module, "SPREAD_OVER_WORKERS", False):
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+            script = getattr(item, "callspec", None) and item.callspec.params.get("script_name")
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0] + (f"::{script}" if script else "")))
 SCRIPTS = ["aeq_td3", "aeq_sac"]
 TD3_SCRIPT = "aeq_td3"
 

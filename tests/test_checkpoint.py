@@ -32,7 +32,7 @@ import torch
 from aeq_utils import device
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.errors import UsageError
-from conftest import DEADLINE_S, ROOT, SCRIPT_TINY_ARGS, main_in_process, subprocess_env
+from conftest import DEADLINE_S, ROOT, SCRIPT_TINY_ARGS, main_in_process, run_main, subprocess_env
 
 TOTAL, EVERY = 400, 100
 EXIT_REQUEUE, EXIT_SIGTERM = 75, 143
@@ -157,31 +157,30 @@ SHORT = 200  # the chain's first run, then extended to TOTAL
 
 
 @pytest.fixture(scope="module")
-def runs(script_name, base_args, popen_script, run_script, tmp_path_factory):
-    """In parallel: the reference run (never interrupted); the chain; a run without checkpoints that gets SIGTERM."""
+def runs(algo, script_name, base_args, popen_script, run_script, tmp_path_factory):
+    """In parallel: the reference run (never interrupted, a process of its own); the chain; a run without
+    checkpoints that gets SIGTERM. The chain's first and last runs, which no signal reaches, run in this process
+    (main() installs its handlers, so on this thread), its two stopped stages as real processes."""
     cwd = tmp_path_factory.mktemp("ckpt")
     dirs = {name: cwd / "runs" / name for name in ("reference", "chain", "no_checkpoints")}
     args = {name: with_flags(base_args, ["--run-name", name]) for name in dirs}
     resume = args["chain"] + ["--resume", "runs/chain"]
 
-    def chain():
-        short = run_script(script_name, with_flag(args["chain"], "--total-timesteps", SHORT), cwd)
-        assert short.returncode == 0, short.stderr
-        short = {"final": final(dirs["chain"]), "checkpoint": checkpoint(dirs["chain"])}
-        stops = {stage: run_until(popen_script, script_name, resume, cwd, dirs["chain"], sig) for stage, sig in CHAIN}
-        return short, stops, run_script(script_name, resume, cwd)
-
-    with ThreadPoolExecutor(3) as pool:
+    with ThreadPoolExecutor(2) as pool:
         reference = pool.submit(run_script, script_name, args["reference"], cwd)
-        chained = pool.submit(chain)
         no_checkpoints = pool.submit(run_until, popen_script, script_name,
                                      with_flag(args["no_checkpoints"], "--checkpoint-frequency", 0), cwd,
                                      dirs["no_checkpoints"], signal.SIGTERM, has_row(100))
-        out = {"reference": reference.result(), "chain": chained.result(), "no_checkpoints": no_checkpoints.result()}
-    for proc in [out["reference"], out["chain"][2]]:
+        first = run_main(algo, with_flag(args["chain"], "--total-timesteps", SHORT), cwd)
+        assert first.returncode == 0, first.stderr
+        short = {"final": final(dirs["chain"]), "checkpoint": checkpoint(dirs["chain"])}
+        stops = {stage: run_until(popen_script, script_name, resume, cwd, dirs["chain"], sig) for stage, sig in CHAIN}
+        last = run_main(algo, resume, cwd)
+        out = {"reference": reference.result(), "no_checkpoints": no_checkpoints.result()}
+    for proc in [out["reference"], last]:
         assert proc.returncode == 0, f"{proc.args}:\n{proc.stdout}\n{proc.stderr}"
         assert "Traceback" not in proc.stderr and "torch threads" not in proc.stderr, proc.stderr
-    return {"dirs": dirs, "short": out["chain"][0], "stops": out["chain"][1], "no_checkpoints": out["no_checkpoints"]}
+    return {"dirs": dirs, "short": short, "stops": stops, "no_checkpoints": out["no_checkpoints"]}
 
 
 def test_resumed_run_matches_the_uninterrupted_run(runs, script_name):

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from aeq_utils import checkpoint, errors, memory, run_folder, runs
-from conftest import DEADLINE_S, ROOT, TINY_ARGS, subprocess_env, with_default_sigint
+from conftest import DEADLINE_S, ROOT, TINY_ARGS, run_main, subprocess_env, with_default_sigint
 
 STATUS = re.compile(r"^\[status\] step (\d+)/(\d+) \((\d+)%\)  ([\d.]+) steps/s  ETA (\S+) \((.+)\)  last eval (.+)$")
 
@@ -369,14 +369,11 @@ def test_the_memory_available_is_the_smallest_of_the_kernel_and_the_cgroup(tmp_p
 
 # ------------------------------------------------------------------------------- status lines
 
-def test_a_run_without_a_terminal_prints_a_status_line_at_each_evaluation(script_name, tmp_path):
-    log = tmp_path / "run.log"
-    cmd = [sys.executable, str(ROOT / f"{script_name}.py"), *TINY_ARGS, "--run-name", "r"]
-    if script_name == "aeq_sac":
-        cmd += ["--utd-ratio", "2", "--policy-frequency", "2"]
-    with open(log, "w") as out:  # stdout on a file, as in a sweep's log or Slurm's output
-        assert subprocess.run(cmd, cwd=tmp_path, env=subprocess_env(), stdout=out, timeout=DEADLINE_S).returncode == 0
-    lines = [STATUS.match(line) for line in log.read_text().splitlines() if line.startswith("[status]")]
+def test_a_run_without_a_terminal_prints_a_status_line_at_each_evaluation(algo, tmp_path):
+    # in process, stdout is a buffer, no terminal: as a sweep's log or Slurm's output is
+    proc = run_main(algo, tiny(algo, "--run-name", "r"), tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = [STATUS.match(line) for line in proc.stdout.splitlines() if line.startswith("[status]")]
     assert all(lines) and [(m[1], m[2], m[3]) for m in lines] == [("100", "200", "50"), ("200", "200", "100")]
     first, last = lines
     assert float(first[4]) > 0 and first[5] != "-" and last[5] == "0:00:00"

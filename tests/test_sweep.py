@@ -28,6 +28,14 @@ from aeq_utils.run_flags import FREE_ON_RESUME
 from tests.conftest import ROOT, TINY_ARGS, subprocess_env, with_default_sigint
 
 SWEEP = ROOT / "scripts" / "sweep.py"
+MEASURE_STEP_TIMES = execute.estimate.step_times  # the real one, for the test of the measurement itself
+
+
+@pytest.fixture(autouse=True)
+def quick_estimates(monkeypatch):
+    """A dry run measures each configuration for about a second (aeq_repro/estimate.py): in process, the dry
+    runs here take fixed step times instead, as the tests of the estimate do; one test measures for real."""
+    monkeypatch.setattr(execute.estimate, "step_times", lambda planned, threads: (1e-4, 1e-2))
 # the sweep's tiny runs: TD3 (2 critics) on Hopper-v5 with TINY_ARGS' sizes, a checkpoint every 100 steps
 TINY_SWEEP = ["--script", "aeq_td3.py", "--env-ids", "Hopper-v5", "--variants", "TD3", "--checkpoint-frequency", "100"]
 SMALL = ["--learning-starts", "100", "--eval-frequency", "100"]  # what a budget of a few hundred steps needs
@@ -1095,7 +1103,6 @@ def estimate_makespan(durations, slots):
 
 def test_a_dry_run_warns_of_no_checkpoint_before_the_end_and_too_few_evaluations(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(execute.estimate, "step_times", lambda planned, threads: (0.001, 0.01))
     code, out, err = sweep_main([*TD3_ARGS, "--dry-run", "--", *SMALL[:2], "--total-timesteps", "20000"], capsys)
     assert code == 0 and err.splitlines() == [  # the sweep's default --checkpoint-frequency, the script's eval's
         "warning: --checkpoint-frequency 50000 is not below the budget of 1 run(s) (--total-timesteps 20000): they "
@@ -1110,5 +1117,5 @@ def test_a_dry_run_warns_of_no_checkpoint_before_the_end_and_too_few_evaluations
 def test_a_configurations_step_times_are_measured_with_the_scripts_own_objects():
     """The real measurement, on the tiny sizes: positive times, the learning step the dearer."""
     args = plan_of([*TD3_ARGS, "--", *TINY_EXTRA])[NAME].planned
-    random_s, learning_s = execute.estimate.step_times(args, threads=1)
+    random_s, learning_s = MEASURE_STEP_TIMES(args, threads=1)
     assert 0 < random_s < learning_s
