@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "results"
 SMALL_FILES = {"args.json", "evaluations.csv", "bias.csv", "familiarity.csv", "final.json"}
+INSTRUMENT_FILES = {"bias.csv", "familiarity.csv"}  # where the run measured them (AEQ-SAC's runs track no slots)
 
 
 def test_every_run_the_report_counts_is_committed_with_only_its_small_files():
@@ -29,7 +30,7 @@ def test_every_run_the_report_counts_is_committed_with_only_its_small_files():
     assert counted, "results/report.json counts no run"
     assert set(in_git) == counted, "results/runs in git differs from the runs results/report.json counts"
     for run, names in in_git.items():
-        assert names == SMALL_FILES, f"results/runs/{run} holds {sorted(names)}"
+        assert SMALL_FILES - INSTRUMENT_FILES <= names <= SMALL_FILES, f"results/runs/{run} holds {sorted(names)}"
     # and a new run's small files would be committed too: .gitignore's runs/ must not swallow results/runs
     # (files already in git stay tracked whatever .gitignore says, so ask git about the paths themselves)
     ignored = subprocess.run(["git", "check-ignore", "--no-index", *committed.stdout.split()], cwd=ROOT,
