@@ -46,7 +46,7 @@ def test_the_report_regenerates_the_committed_tables_and_numbers(tmp_path):
         assert (out / name).read_text() == (RESULTS / name).read_text(), f"results/{name} is stale"
     assert json.loads((out / "report.json").read_text()) == json.loads((RESULTS / "report.json").read_text())
     for figure in ("fig1_table1_curves.png", "table3_curves.png", "fig4_familiarity.png", "fig4_counts_theory.png",
-                   "fig6_bias_td3.png"):
+                   "fig6_bias_td3.png", "fig2_table2_curves.png", "fig7_bias_sac.png"):
         assert (out / figure).stat().st_size > 0 and (RESULTS / figure).exists(), figure
 
 
