@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
+import prestarted
+
 # The runs in process too get one intra-op thread, as subprocess_env gives the subprocesses: on 2 shared cores a
 # second thread spin-waits for a busy core, and a tiny run takes 10-30 times as long. It also makes a checkpoint
 # written in a subprocess resume in process with the torch thread count it was made with.
@@ -116,9 +118,9 @@ DEADLINE_S = 900
 
 
 def _run_script(name, args, cwd, timeout=DEADLINE_S):
-    """Runs `python <name>.py args...` in `cwd`; returns the CompletedProcess (text stdout / stderr)."""
-    return subprocess.run([sys.executable, str(script_path(name)), *map(str, args)], cwd=cwd,
-                          env=subprocess_env(), capture_output=True, text=True, timeout=timeout)
+    """Runs `python <name>.py args...` in `cwd` (a process forked from tests/prestarted.py's server, which has
+    done the imports); returns the CompletedProcess (text stdout / stderr)."""
+    return prestarted.run([script_path(name), *args], cwd, subprocess_env(), timeout)
 
 
 def with_default_sigint():
@@ -128,9 +130,8 @@ def with_default_sigint():
 
 
 def _popen_script(name, args, cwd):
-    return subprocess.Popen([sys.executable, str(script_path(name)), *map(str, args)], cwd=cwd,
-                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=with_default_sigint)
+    """`python <name>.py args...` in `cwd`, running: a Popen-like process (tests/prestarted.py), text pipes."""
+    return prestarted.popen([script_path(name), *args], cwd, subprocess_env(), preexec_fn=with_default_sigint)
 
 
 def _find_run_dir(cwd):

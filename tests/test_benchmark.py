@@ -1,6 +1,5 @@
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -10,7 +9,8 @@ import torch
 import aeq_td3
 import aeq_sac
 from aeq_utils import kernels
-from conftest import DEADLINE_S, EPS32
+import prestarted
+from conftest import DEADLINE_S, EPS32, subprocess_env
 from benchmarks.speed import (LoopAEQSAC, LoopAEQTD3, compare_sac_updates, compare_updates, copy_loop_to_ensemble,
                               loop_target, sac_learning_step, scripts_at)
 
@@ -146,10 +146,10 @@ def test_speed_smoke(tmp_path):
     configuration and found the loop baselines and the ensembles equal. No timing is asserted: one round of
     3 steps measures nothing, timings belong in the benchmark's output."""
     out = tmp_path / "speed.json"
-    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
+    cmd = [os.path.join(ROOT, "benchmarks", "speed.py"), "--steps", "3", "--rounds", "1",
            "--prefill", "300", "--buffer-size", "1000", "--sample-calls", "5", "--sample-rounds", "1",
            "--threads", "1", "--device", "cpu", "--sac-utd", "2", "--sac-steps", "1", "--json", str(out)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=DEADLINE_S, cwd=ROOT)
+    res = prestarted.run(cmd, ROOT, subprocess_env(), DEADLINE_S)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "check: LoopAEQTD3 and AEQTD3 agree" in res.stdout and "check: LoopAEQSAC and AEQSAC agree" in res.stdout
     assert "| N | ensemble SPS | loop SPS | ensemble / loop |" in res.stdout

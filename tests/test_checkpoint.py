@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 
+import prestarted
 from aeq_utils import device
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.errors import UsageError
@@ -554,8 +555,8 @@ m.save_checkpoint(sys.argv[1], {{"version": 2, "w": torch.zeros(10**6)}})
 
 def test_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(tmp_path):
     path = tmp_path / "checkpoint.pt"
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(root=str(ROOT), deadline=DEADLINE_S), str(path)],
-                             env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = prestarted.popen(["-c", CHILD.format(root=str(ROOT), deadline=DEADLINE_S), path], tmp_path,
+                             subprocess_env())
     try:
         ready, _, _ = select.select([child.stdout], [], [], DEADLINE_S)  # a deadline on the wait
         assert ready, f"the child did not start its second checkpoint within {DEADLINE_S} s"

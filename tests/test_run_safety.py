@@ -20,6 +20,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+import prestarted
 from aeq_utils import checkpoint, errors, memory, run_folder, runs
 from conftest import DEADLINE_S, ROOT, TINY_ARGS, run_main, subprocess_env, with_default_sigint
 
@@ -121,8 +122,7 @@ def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(td3, checkpoin
     files of the run never interrupted (both in this process: one torch thread, as the subprocess had)."""
     cwd = copy_of(checkpointed, tmp_path)
     budget = 700  # a resume keeps it: the run is still going when the Ctrl-C comes, after step 400
-    run = subprocess.Popen(resume_command(budget), cwd=cwd, env=subprocess_env(), stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, preexec_fn=with_default_sigint)
+    run = prestarted.popen(resume_command(budget), cwd, subprocess_env(), preexec_fn=with_default_sigint)
     csv = cwd / "runs" / "r" / "evaluations.csv"
     wait_for(lambda: csv.read_text().count("\n") >= 5, "evaluation at step 400", run)  # the header, 100 ... 400
     run.send_signal(signal.SIGINT)
@@ -131,7 +131,7 @@ def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(td3, checkpoin
     step = int(re.fullmatch(r"interrupted \(Ctrl-C\) after step (\d+): checkpoint written; continue with: python "
                             rf"{re.escape(str(ROOT / 'aeq_td3.py'))} --resume runs/r", err.strip())[1])
     assert torch.load(cwd / "runs" / "r" / "checkpoint.pt", weights_only=True)["global_step"] == step >= 400
-    assert main_in_process(td3, resume_command(budget)[2:], cwd, monkeypatch) == 0
+    assert main_in_process(td3, resume_command(budget)[1:], cwd, monkeypatch) == 0
     assert f"resumed from step {step} (of {budget})" in capsys.readouterr().out
     straight = tmp_path / "straight"
     straight.mkdir()
@@ -199,11 +199,10 @@ def test_a_taken_default_name_gets_a_suffix_even_when_runs_race(tmp_path, monkey
 
 
 def test_two_runs_given_one_run_name_never_share_its_folder(script_name, tmp_path):
-    cmd = [sys.executable, str(ROOT / f"{script_name}.py"), *TINY_ARGS, "--run-name", "same"]
+    cmd = [ROOT / f"{script_name}.py", *TINY_ARGS, "--run-name", "same"]
     if script_name == "aeq_sac":
         cmd += ["--utd-ratio", "2", "--policy-frequency", "2"]
-    procs = [subprocess.Popen(cmd, cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for _ in range(2)]
+    procs = [prestarted.popen(cmd, tmp_path, subprocess_env()) for _ in range(2)]
     results = [p.communicate(timeout=DEADLINE_S) + (p.returncode,) for p in procs]
     codes = sorted(code for _, _, code in results)
     # whichever made the folder first runs; the other stops before writing: 73 while the first holds the folder,
@@ -235,8 +234,8 @@ def holds(path, proc):
 def checkpointed(tmp_path_factory):
     """A finished tiny TD3 run with a checkpoint at its last step, 200: resumes below extend it."""
     cwd = tmp_path_factory.mktemp("checkpointed")
-    cmd = [sys.executable, str(ROOT / "aeq_td3.py"), *TINY_ARGS, "--run-name", "r", "--checkpoint-frequency", "100"]
-    proc = subprocess.run(cmd, cwd=cwd, env=subprocess_env(), capture_output=True, text=True, timeout=DEADLINE_S)
+    cmd = [ROOT / "aeq_td3.py", *TINY_ARGS, "--run-name", "r", "--checkpoint-frequency", "100"]
+    proc = prestarted.run(cmd, cwd, subprocess_env(), DEADLINE_S)
     assert proc.returncode == 0, proc.stderr
     return cwd
 
@@ -247,7 +246,8 @@ def copy_of(checkpointed, tmp_path):
 
 
 def resume_command(total):
-    return [sys.executable, str(ROOT / "aeq_td3.py"), "--resume", "runs/r", "--total-timesteps", str(total)]
+    """`python aeq_td3.py --resume runs/r ...`, without the `python`."""
+    return [str(ROOT / "aeq_td3.py"), "--resume", "runs/r", "--total-timesteps", str(total)]
 
 
 def test_two_resumes_at_once_one_refuses_and_the_evaluations_are_one_series(checkpointed, tmp_path):
@@ -255,14 +255,12 @@ def test_two_resumes_at_once_one_refuses_and_the_evaluations_are_one_series(chec
     second stops before writing anything, naming the folder and the holder, exit 73."""
     cwd = copy_of(checkpointed, tmp_path)
     lock = cwd / "runs" / "r.lock"
-    first = subprocess.Popen(resume_command(600), cwd=cwd, env=subprocess_env(), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    first = prestarted.popen(resume_command(600), cwd, subprocess_env())
     wait_for(lambda: holds(lock, first), "lock taken by the first resume", first)
     first.send_signal(signal.SIGSTOP)
     try:
         before = {p.name: p.read_bytes() for p in (cwd / "runs" / "r").iterdir() if p.is_file()}
-        second = subprocess.run(resume_command(600), cwd=cwd, env=subprocess_env(), capture_output=True, text=True,
-                                timeout=DEADLINE_S)
+        second = prestarted.run(resume_command(600), cwd, subprocess_env(), DEADLINE_S)
         after = {p.name: p.read_bytes() for p in (cwd / "runs" / "r").iterdir() if p.is_file()}
     finally:
         first.send_signal(signal.SIGCONT)
@@ -279,14 +277,13 @@ def test_two_resumes_at_once_one_refuses_and_the_evaluations_are_one_series(chec
 def test_a_holder_killed_with_sigkill_leaves_the_folder_free(td3, checkpointed, tmp_path, monkeypatch, capsys):
     """flock dies with its process: the lock file still names the dead holder, and a resume proceeds."""
     cwd = copy_of(checkpointed, tmp_path)
-    holder = subprocess.Popen(resume_command(300), cwd=cwd, env=subprocess_env(), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+    holder = prestarted.popen(resume_command(300), cwd, subprocess_env())
     wait_for(lambda: holds(cwd / "runs" / "r.lock", holder), "lock taken", holder)
     holder.send_signal(signal.SIGSTOP)  # held, no further step
     holder.kill()
     holder.wait()
     assert holds(cwd / "runs" / "r.lock", holder)  # the file is left; the lock is not
-    assert main_in_process(td3, resume_command(300)[2:], cwd, monkeypatch) == 0
+    assert main_in_process(td3, resume_command(300)[1:], cwd, monkeypatch) == 0
     assert "resumed from step 200 (of 300)" in capsys.readouterr().out
 
 

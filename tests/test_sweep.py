@@ -20,6 +20,7 @@ from types import SimpleNamespace
 
 import pytest
 
+import prestarted
 from aeq_repro import cli, execute, grid as grid_module, jobs, ledger, live, plan
 from aeq_repro.ledger import Outcome
 from aeq_utils import run_folder
@@ -47,8 +48,7 @@ def run_sweep(args, cwd, env=None, timeout=240, dry_run=False):
     if dry_run:  # before the extra flags
         k = args.index("--") if "--" in args else len(args)
         args = [*args[:k], "--dry-run", *args[k:]]
-    return subprocess.run([sys.executable, str(SWEEP), *map(str, args)], cwd=cwd, env=env or subprocess_env(),
-                          capture_output=True, text=True, timeout=timeout)
+    return prestarted.run([SWEEP, *args], cwd, env or subprocess_env(), timeout)
 
 
 def grid(**kw):
@@ -444,9 +444,8 @@ def test_a_sweeps_job_beside_a_hand_started_resume_of_its_run_leaves_it_alone(tm
     first = [*TINY_SWEEP, "--seeds", "1", "--", *TINY_EXTRA]
     code, out, err = sweep_main(first, capsys)
     assert code == 0 and "1 done now" in out, out + err  # the job's script took over the job's lock
-    by_hand = subprocess.Popen([sys.executable, str(ROOT / "aeq_td3.py"), "--resume", f"runs/{NAME}",
-                                "--total-timesteps", "400"], cwd=tmp_path, env=subprocess_env(),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    by_hand = prestarted.popen([ROOT / "aeq_td3.py", "--resume", f"runs/{NAME}", "--total-timesteps", "400"],
+                               tmp_path, subprocess_env())
     lock = tmp_path / "runs" / f"{NAME}.lock"
     wait_until(lambda: lock.read_text().startswith(f"pid {by_hand.pid} "), "lock taken by the resume", proc=by_hand)
     by_hand.send_signal(signal.SIGSTOP)

@@ -54,6 +54,9 @@ def familiarity_theory_table(groups, found):
     return "\n".join(lines) + "\n"
 
 
+PLOTTED_POINTS = 1000  # per theory curve, about twice the width in pixels of a panel
+
+
 def plot_counts_against_theory(groups, found, path, figure, save):
     """Each tracked transition's count over training (the mean over seeds) against theory's E[c] ± 2 sd; figure
     and save are the report's (aeq_repro.figures)."""
@@ -67,7 +70,9 @@ def plot_counts_against_theory(groups, found, path, figure, save):
         ax, (counts, theory) = axes.flat[k], found[id(g)]
         for j, transition in enumerate(sorted(counts)):
             color = f"C{j % 10}"
-            x, mean, sd = theory[transition]
+            # theory has a point per step; a few per pixel draw the same curve, and the legend's loc="best"
+            # tests every vertex, which at 50k steps is most of the report's time
+            x, mean, sd = (a[::max(1, len(a) // PLOTTED_POINTS)] for a in theory[transition])
             ax.plot(x, mean, color=color, linestyle="--", linewidth=1)
             ax.fill_between(x, mean - 2 * sd, mean + 2 * sd, color=color, alpha=0.15, linewidth=0)
             first_x = counts[transition][0][0]
