@@ -13,9 +13,9 @@ the script's process, sends its pid, then its exit status (negative for a signal
 server exits when the test process that started it closes its stdin (at exit, or when it dies).
 
 Only what the server imported at its start is shared, so `popen` forks only this repository's own scripts and
-`python -c` code, in the environment the server was started with (tests.conftest.subprocess_env()); any other
-command or environment gets a real subprocess, and so does a test whose point is a fresh interpreter (which
-modules a start imports, a snippet that must set up its own sys.path).
+`python -c` code, from a server started in the same environment (one per environment: an in-process sweep sets
+PYTHONPATH for its jobs, say); any other command gets a real subprocess, and so does a test whose point is a fresh
+interpreter (which modules a start imports, a snippet that must set up its own sys.path).
 """
 import json
 import os
@@ -152,18 +152,28 @@ class Forked:
         return texts["out"], texts["err"]
 
 
-_server = {}
+def import_key(env):
+    """What of an environment a Python's imports may depend on: all of it, but for pytest's PYTEST_CURRENT_TEST,
+    which names the test and its phase (so it differs between a fixture and its test) and which nothing reads."""
+    return frozenset((k, v) for k, v in env.items() if k != "PYTEST_CURRENT_TEST")
 
 
-def _server_path(env):
-    """The socket of this test process's server, started at the first call."""
-    if "path" not in _server:
+_servers = {}  # import_key(env): (socket path, server process), one server per environment, started at first use
+
+
+def server_path(env):
+    """The socket of this test process's server for `env`, started at the first call."""
+    key = import_key(env)
+    if key not in _servers:
         path = os.path.join(tempfile.mkdtemp(prefix="prestarted-"), "socket")
+        # SIGINT at its default, as tests.conftest.with_default_sigint gives a real process: a shell's background
+        # job (CI started with `&`) ignores it, and the server's forks would inherit that
         proc = subprocess.Popen([sys.executable, __file__, path], env=env, stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True)
+                                stdout=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         assert proc.stdout.readline() == "ready\n", "the tests' process server did not start"
-        _server.update(path=path, env=env, proc=proc)
-    return _server["path"]
+        _servers[key] = (path, proc)
+    return _servers[key][0]
 
 
 def forkable(argv):
@@ -172,11 +182,11 @@ def forkable(argv):
 
 
 def popen(argv, cwd, env, **popen_kwargs):
-    """`python *argv` in cwd with `env`, forked from the server where it can be (module docstring), else started
-    as a subprocess with popen_kwargs (text pipes)."""
+    """`python *argv` in cwd with `env`, forked from the server for `env` where it can be (module docstring), else
+    started as a subprocess with popen_kwargs (text pipes)."""
     argv = [str(a) for a in argv]
-    if forkable(argv) and _server.get("env", env) == env:
-        return Forked(_server_path(env), argv, cwd, env)
+    if forkable(argv):
+        return Forked(server_path(env), argv, cwd, env)
     return subprocess.Popen([sys.executable, *argv], cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **popen_kwargs)
 

@@ -218,9 +218,10 @@ def test_saved_model_loads_into_actor_and_critics(runs, algo):
 
 
 def test_capture_video_writes_videos(script_name, script_args, run_script, find_run_dir, tmp_path):
-    # MuJoCo renders headless: the script defaults MUJOCO_GL to egl when asked for videos. 60 steps hold a few
-    # of a random Hopper's episodes, the first of which is filmed; learning is not what this checks
-    short = ["--total-timesteps", "60", "--learning-starts", "50", "--eval-frequency", "60"]
+    # MuJoCo renders headless: the script defaults MUJOCO_GL to egl when asked for videos. 10 steps are part of
+    # the first episode, which is filmed and saved when the run closes its env; learning is not what this checks,
+    # and each frame costs a tenth of a second of software rendering
+    short = ["--total-timesteps", "10", "--learning-starts", "5", "--eval-frequency", "10"]
     proc = run_script(script_name, script_args + ["--capture-video", *short], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert list((find_run_dir(tmp_path) / "videos").glob("*.mp4")), proc.stderr  # inside the run's own folder
