@@ -8,7 +8,8 @@ import sys
 import prestarted
 from conftest import DEADLINE_S, ROOT, subprocess_env
 
-SLEEPER = ("import time\nprint('sleeping', flush=True)\ntry:\n    time.sleep(600)\nexcept KeyboardInterrupt:\n"
+# "sleeping" inside the try: a SIGINT right after it must find the handler
+SLEEPER = ("import time\ntry:\n    print('sleeping', flush=True)\n    time.sleep(600)\nexcept KeyboardInterrupt:\n"
            "    print('interrupted', flush=True)\n    raise")
 
 
