@@ -31,11 +31,15 @@ def pytest_collection_modifyitems(items):
     """xdist groups (pytest.ini's --dist loadgroup): a test file's tests of one script (the `script_name`
     parameter), and its tests of none, each run on one worker, where the module fixtures they share are made
     once (those of one script are made per script anyway, so the two scripts' halves of a file may go to two
-    workers); a file that sets SPREAD_OVER_WORKERS (the learning checks) has its tests spread one by one."""
+    workers). A slow test (a learning check, a sweep's real runs: minutes each, sharing no fixture) is a unit of
+    its own, so that `-m slow` spreads them over the workers in collection order (test_learning.py's CHECKS says
+    why its order matters)."""
     for item in items:
-        if not getattr(item.module, "SPREAD_OVER_WORKERS", False):
+        if item.get_closest_marker("slow") is None:
             script = getattr(item, "callspec", None) and item.callspec.params.get("script_name")
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0] + (f"::{script}" if script else "")))
+
+
 SCRIPTS = ["aeq_td3", "aeq_sac"]
 TD3_SCRIPT = "aeq_td3"
 
@@ -131,7 +135,7 @@ def with_default_sigint():
 
 def _popen_script(name, args, cwd):
     """`python <name>.py args...` in `cwd`, running: a Popen-like process (tests/prestarted.py), text pipes."""
-    return prestarted.popen([script_path(name), *args], cwd, subprocess_env(), preexec_fn=with_default_sigint)
+    return prestarted.popen([script_path(name), *args], cwd, subprocess_env())
 
 
 def _find_run_dir(cwd):

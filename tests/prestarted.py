@@ -7,15 +7,15 @@ signals, exit status, stdout and stderr, and the interpreter's own way to end (S
 atexit, a KeyboardInterrupt), because the forked child leaves the server's loop and runs the script at the top
 level of this file, as `python script.py` would run it.
 
-The server (`python tests/prestarted.py SOCKET`, started once per test process by `popen`) takes one connection
-per process: the test sends {argv, cwd, env} with its pipes' write ends (SCM_RIGHTS); a watcher forked for it forks
-the script's process, sends its pid, then its exit status (negative for a signal, as Popen's returncode). The
-server exits when the test process that started it closes its stdin (at exit, or when it dies).
+The server (`python tests/prestarted.py SOCKET`, started by `popen` once per test process and environment) takes
+one connection per process: the test sends {argv, cwd, env} with its pipes' write ends (SCM_RIGHTS); a watcher
+forked for it forks the script's process, sends its pid, then its exit status (negative for a signal, as Popen's
+returncode). The server exits when the test process that started it closes its stdin (at exit, or when it dies).
 
 Only what the server imported at its start is shared, so `popen` forks only this repository's own scripts and
 `python -c` code, from a server started in the same environment (one per environment: an in-process sweep sets
-PYTHONPATH for its jobs, say); any other command gets a real subprocess, and so does a test whose point is a fresh
-interpreter (which modules a start imports, a snippet that must set up its own sys.path).
+PYTHONPATH for its jobs, say); a test that runs any other command starts a real subprocess, and so does a test
+whose point is a fresh interpreter (which modules a start imports, a snippet that must set up its own sys.path).
 """
 import json
 import os
@@ -61,9 +61,12 @@ def serve(path):
                 return json.loads(message), fds
             for fd in fds:
                 os.close(fd)  # the script's process holds the pipes: the test sees EOF when it ends
-            conn.send(str(pid).encode())
-            _, status = os.waitpid(pid, 0)
-            conn.send(str(os.waitstatus_to_exitcode(status)).encode())
+            try:
+                conn.send(str(pid).encode())
+                _, status = os.waitpid(pid, 0)
+                conn.send(str(os.waitstatus_to_exitcode(status)).encode())
+            except BrokenPipeError:  # the test stopped waiting for this process
+                pass
             os._exit(0)
         conn.close()
         for fd in fds:
@@ -181,14 +184,11 @@ def forkable(argv):
     return argv[0] == "-c" or Path(argv[0]).resolve().is_relative_to(ROOT)
 
 
-def popen(argv, cwd, env, **popen_kwargs):
-    """`python *argv` in cwd with `env`, forked from the server for `env` where it can be (module docstring), else
-    started as a subprocess with popen_kwargs (text pipes)."""
+def popen(argv, cwd, env):
+    """`python *argv` in cwd with `env`, forked from the server for `env`: a running Forked (text pipes)."""
     argv = [str(a) for a in argv]
-    if forkable(argv):
-        return Forked(server_path(env), argv, cwd, env)
-    return subprocess.Popen([sys.executable, *argv], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **popen_kwargs)
+    assert forkable(argv), f"{argv[0]} is not this repository's: start it with subprocess (module docstring)"
+    return Forked(server_path(env), argv, cwd, env)
 
 
 def run(argv, cwd, env, timeout):

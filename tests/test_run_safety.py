@@ -22,7 +22,7 @@ import torch
 
 import prestarted
 from aeq_utils import checkpoint, errors, memory, run_folder, runs
-from conftest import DEADLINE_S, ROOT, TINY_ARGS, run_main, subprocess_env, with_default_sigint
+from conftest import DEADLINE_S, ROOT, TINY_ARGS, run_main, subprocess_env
 
 STATUS = re.compile(r"^\[status\] step (\d+)/(\d+) \((\d+)%\)  ([\d.]+) steps/s  ETA (\S+) \((.+)\)  last eval (.+)$")
 
@@ -121,16 +121,16 @@ def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(td3, checkpoin
     checkpoint of it is written, the resume command printed (exit 130); that command continues the run to the
     files of the run never interrupted (both in this process: one torch thread, as the subprocess had)."""
     cwd = copy_of(checkpointed, tmp_path)
-    budget = 700  # a resume keeps it: the run is still going when the Ctrl-C comes, after step 400
-    run = prestarted.popen(resume_command(budget), cwd, subprocess_env(), preexec_fn=with_default_sigint)
+    budget = 500  # a resume keeps it: the run is still going when the Ctrl-C comes, after step 300
+    run = prestarted.popen(resume_command(budget), cwd, subprocess_env())
     csv = cwd / "runs" / "r" / "evaluations.csv"
-    wait_for(lambda: csv.read_text().count("\n") >= 5, "evaluation at step 400", run)  # the header, 100 ... 400
+    wait_for(lambda: csv.read_text().count("\n") >= 4, "evaluation at step 300", run)  # the header, 100 ... 300
     run.send_signal(signal.SIGINT)
     out, err = run.communicate(timeout=DEADLINE_S)
     assert run.returncode == errors.EXIT_INTERRUPTED == 130, err
     step = int(re.fullmatch(r"interrupted \(Ctrl-C\) after step (\d+): checkpoint written; continue with: python "
                             rf"{re.escape(str(ROOT / 'aeq_td3.py'))} --resume runs/r", err.strip())[1])
-    assert torch.load(cwd / "runs" / "r" / "checkpoint.pt", weights_only=True)["global_step"] == step >= 400
+    assert torch.load(cwd / "runs" / "r" / "checkpoint.pt", weights_only=True)["global_step"] == step >= 300
     assert main_in_process(td3, resume_command(budget)[1:], cwd, monkeypatch) == 0
     assert f"resumed from step {step} (of {budget})" in capsys.readouterr().out
     straight = tmp_path / "straight"
