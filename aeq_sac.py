@@ -175,7 +175,8 @@ class Actor(nn.Module):
         return self.fc_mean(x), log_std
 
     def forward(self, x):
-        return torch.tanh(self.distribution(x)[0]) * self.action_scale + self.action_bias
+        mean, _ = self.distribution(x)
+        return torch.tanh(mean) * self.action_scale + self.action_bias
 
     def get_action(self, x, noise=None):
         """A reparameterised sample a ~ pi(.|s), its log-probability [B], and the deterministic action.
