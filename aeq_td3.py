@@ -17,11 +17,13 @@ import torch.nn.functional as F
 
 from aeq_utils.bias import RestoredStateBiasMeter
 from aeq_utils.checkpoint import EpisodeRecorder
-from aeq_utils.cli import check_env, check_run_args, exit_codes, parse_flags, resume_args
+from aeq_utils.checks import check_env, check_run_args
+from aeq_utils.endings import exit_codes
+from aeq_utils.flags import parse_flags, resume_args
 from aeq_utils.device import choose_device
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp, use_fused_where_it_matches
-from aeq_utils.runs import Run
+from aeq_utils.training_run import Run
 from aeq_utils.sim_state import get_sim_state, sim_state_size
 
 
@@ -430,7 +432,7 @@ def evaluate(actor, env, episodes, device):
 
 def train(args: Args):
     device = choose_device(args.cuda, args.torch_deterministic)
-    run = Run(args, SCRIPT, device)  # runs/{run_name} or the --resume folder with its checkpoint, for this process
+    run = Run(args, SCRIPT, device, CriticEnsemble, ReplayBuffer)  # runs/{run_name} or the --resume folder
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)

@@ -10,9 +10,9 @@ from dataclasses import asdict
 
 import torch
 
-from aeq_repro.plan import TO_RUN, State
+from aeq_repro.ledger import TO_RUN, State
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
-from aeq_utils.run_folder import RUNS, SCORE_WINDOW, checkpoint_step
+from aeq_utils.run_folder import RUNS, SCORE_WINDOW, RunFolder
 
 RANDOM_PROBE_STEPS = 200  # random-phase steps timed per configuration
 LEARNING_PROBE_S, LEARNING_PROBE_STEPS = 1.0, 50  # learning steps timed until either is reached, after one untimed
@@ -56,7 +56,7 @@ def step_times(planned, threads):
 
 def steps_left(plan):
     """(random-phase steps, learning-phase steps) that the plan's run has still to take."""
-    start = (checkpoint_step(RUNS / plan.run.name) or 0) if plan.state in (State.RESUME, State.EXTEND) else 0
+    start = (RunFolder(RUNS / plan.run.name).checkpoint_step() or 0) if plan.state in (State.RESUME, State.EXTEND) else 0
     total, starts = plan.planned.total_timesteps, plan.planned.learning_starts
     return max(starts - start, 0), total - max(start, starts)
 

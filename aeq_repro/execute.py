@@ -9,12 +9,10 @@ from collections import Counter
 from tqdm import tqdm
 
 from aeq_repro import estimate, jobs, live
-from aeq_repro.ledger import FAILED, LOGS, Outcome
-from aeq_repro.plan import TO_RUN, State
-from aeq_utils.errors import EXIT_DISK_FULL, EXIT_REQUEUE, UsageError
-from aeq_utils.run_folder import error_lines, warn
-
-RERUN_LATER = (Outcome.STOPPED, Outcome.INTERRUPTED, Outcome.BUSY)  # the same command again goes on with them
+from aeq_repro.ledger import FAILED, RERUN_LATER, TO_RUN, Outcome, State
+from aeq_repro.sweep_files import FOLDER, SUBMITIT, SweepFiles
+from aeq_utils.console import warn
+from aeq_utils.errors import EXIT_DISK_FULL, EXIT_ERROR, EXIT_REQUEUE, UsageError
 
 
 class Progress:
@@ -23,17 +21,18 @@ class Progress:
     def __init__(self, total, status_every=0.0):
         self.bar = tqdm(total=total, unit="run", disable=not sys.stdout.isatty(), dynamic_ncols=True)
         self.results = {}  # name: (how it started, its Attempt)
-        self.status_every, self.last_status = status_every, time.time()
+        self.status_every, self.last_status_time = status_every, time.time()
 
-    def finished(self, name, planned, attempt):
-        """planned: the run's state when the sweep planned it; a requeued job's own plan says how it went on."""
+    def report(self, name, planned, attempt):
+        """One run's ended job, in a line; planned: its state when the sweep planned it (a requeued job's own
+        plan says how it went on)."""
         how = planned if planned is State.RERUN or attempt.how is None else attempt.how
         self.results[name] = (how, attempt)
-        outcome, log = attempt.outcome, LOGS / f"{name}.log"
+        outcome, log = attempt.outcome, SweepFiles(name).log
         if outcome is Outcome.DONE:
             again = {State.RESUME: "  (resumed)", State.EXTEND: "  (extended)", State.RERUN: "  (rerun)"}.get(how, "")
-            line = (f"done     {name}  final score {attempt.final['final_score']:.1f}  wall "
-                    f"{attempt.final['wall_time_s']:.0f} s{again}")
+            line = (f"done     {name}  final score {attempt.final.final_score:.1f}  wall "
+                    f"{attempt.final.wall_time_s:.0f} s{again}")
         elif outcome is Outcome.BUSY:
             line = f"busy     {name}  not run: {attempt.message}; rerun the sweep once it has ended"
         elif outcome in RERUN_LATER:
@@ -45,10 +44,11 @@ class Progress:
         self.bar.write(line)
         self.bar.update(1)
 
-    def status(self, names, force=False):
-        """Every running run's step, total and ETA, from the last [status] line of its log."""
-        if names and (force or self.status_every and time.time() - self.last_status >= self.status_every):
-            self.last_status = time.time()
+    def status(self, names):
+        """Every status_every seconds, every running run's step, total and ETA, from the last [status] line of its
+        log."""
+        if names and self.status_every and time.time() - self.last_status_time >= self.status_every:
+            self.last_status_time = time.time()
             for name in names:
                 self.bar.write(f"status   {name}  {live.run_status(name) or 'no [status] line in its log yet'}")
 
@@ -61,7 +61,7 @@ def follow(running, progress, locks, until_one=False):
         for name in [n for n, (_, job, _) in running.items() if job.done()]:
             plan, job, run_job = running.pop(name)
             locks.release([name])
-            progress.finished(name, plan.state, jobs.ended(job, run_job))
+            progress.report(name, plan.state, jobs.ended(job, run_job))
             reported.append(name)
         progress.status(list(running))
         if until_one:
@@ -113,7 +113,7 @@ def execute_slurm(o, todo, extra, progress, locks):
         running[plan.run.name] = (plan, job, run_job)
     array = submitted[0].job_id.split("_")[0]
     progress.bar.write(f"submitted Slurm job array {array} ({len(submitted)} runs); submitit's files in "
-                       f"{LOGS / 'submitit'}")
+                       f"{SUBMITIT}")
     try:
         if o.wait:
             follow(running, progress, locks)
@@ -154,7 +154,7 @@ def run_plans(o, plans, not_run, extra, locks):
     for p in plans:
         if p.state not in (*TO_RUN, State.DONE):
             print(f"left alone: {p.run.name} ({p.state}: {p.note})")
-    LOGS.mkdir(parents=True, exist_ok=True)
+    FOLDER.mkdir(parents=True, exist_ok=True)
     progress = Progress(len(todo), o.status_every)
     # a SIGTERM to the sweep (a batch system, `timeout`) stops it as Ctrl-C does: runs keep their checkpoints
     previous = signal.signal(signal.SIGTERM, interrupt)
@@ -164,7 +164,8 @@ def run_plans(o, plans, not_run, extra, locks):
             execute = execute_local if o.executor == "local" else execute_slurm
             outstanding, disk_full = execute(o, todo, extra, progress, locks)
     except UsageError as e:
-        sys.exit(error_lines(e))
+        print(e.lines(), file=sys.stderr)
+        sys.exit(e.exit_code)
     except KeyboardInterrupt:  # a second Ctrl-C while the runs write their checkpoints
         sys.exit("interrupted again: the stopped runs finish writing their checkpoints on their own")
     finally:
@@ -178,7 +179,7 @@ def run_plans(o, plans, not_run, extra, locks):
     elif later:
         print("rerun the same command to resume the stopped runs, start the others, or follow those on Slurm")
     if any(ended[o] for o in FAILED):
-        sys.exit(1)
+        sys.exit(EXIT_ERROR)
     if disk_full is not None:
         sys.exit(EXIT_DISK_FULL)
     if later:
@@ -188,8 +189,9 @@ def run_plans(o, plans, not_run, extra, locks):
 def summarize(total, states, results, ended, outstanding, slurm):
     """One line that counts every run by its state and outcome, then the end of each failed run's log."""
     how = Counter(h for h, attempt in results.values() if attempt.outcome is Outcome.DONE)
-    waiting = (f"{ended[Outcome.STOPPED] + ended[Outcome.INTERRUPTED] + len(outstanding) * (not slurm)} stopped or "
-               "not started" + f", {len(outstanding)} still on Slurm" * slurm)  # local: not started
+    not_started = 0 if slurm else len(outstanding)  # on Slurm they are queued or running, not unstarted
+    waiting = (f"{ended[Outcome.STOPPED] + ended[Outcome.INTERRUPTED] + not_started} stopped or not started"
+               + (f", {len(outstanding)} still on Slurm" if slurm else ""))
     failed = sum(n for o, n in ended.items() if o in FAILED - {Outcome.DIVERGED})
     print(f"sweep: {total} runs: {ended[Outcome.DONE]} done now ({how[State.EXTEND]} extended, {how[State.RESUME]} "
           f"resumed, {how[State.RERUN]} rerun), {states[State.DONE]} already done, {failed} failed, "
@@ -198,6 +200,6 @@ def summarize(total, states, results, ended, outstanding, slurm):
           f"before, {states[State.FAILED]} {State.FAILED.value}, {states[State.RUNNING]} running elsewhere")
     for name, (_, attempt) in results.items():
         if attempt.outcome not in (Outcome.DONE, *RERUN_LATER):
-            print(f"{attempt.outcome.value}: {name} ({attempt.describe()}), the end of {LOGS / (name + '.log')}:")
-            for line in live.log_tail(LOGS / f"{name}.log"):
+            print(f"{attempt.outcome.value}: {name} ({attempt.describe()}), the end of {SweepFiles(name).log}:")
+            for line in live.log_tail(SweepFiles(name).log):
                 print(f"    {line}")

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 
 from aeq_repro.grid import FIG8_ROWS, GRIDS, VARIANTS
-from aeq_repro.runs import FIG5_TAGS, by_row
+from aeq_repro.report_runs import FIG5_TAGS, by_row
 
 PAPER_FIGURE_ROWS = {row for grid in GRIDS.values() for row in grid.variants}
 # other row names: one of these, chosen by a hash of the name (the same in every figure and every call)

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aeq_utils.errors import UsageError
+from aeq_utils.run_folder import run_name
 
 ROOT = Path(__file__).resolve().parent.parent  # the scripts live here
 
@@ -82,7 +83,7 @@ class GridRun:
 
     @property
     def name(self):
-        return f"{self.env_id}__{self.variant}__{self.seed}"
+        return run_name(self.env_id, self.variant, self.seed)
 
     @property
     def script(self):

@@ -1,5 +1,5 @@
-"""The job that runs one script command (submitit can checkpoint and requeue it), what became of it (Attempt),
-and the local and Slurm executors."""
+"""The job that runs one script command (submitit can checkpoint and requeue it) and returns its Attempt, and the
+local and Slurm executors."""
 import os
 import shlex
 import signal
@@ -7,7 +7,7 @@ import socket
 import subprocess
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 
 import submitit
@@ -15,32 +15,20 @@ from submitit.core.job_environment import JobEnvironment
 
 from aeq_repro import ledger
 from aeq_repro.grid import ROOT
-from aeq_repro.ledger import LOGS, Outcome
-from aeq_repro.live import HEARTBEAT_S, last_line, sweep_file
-from aeq_repro.plan import TO_RUN, State, plan_run
+from aeq_repro.ledger import TO_RUN, Attempt, Outcome, State
+from aeq_repro.live import HEARTBEAT_S, last_line
+from aeq_repro.plan import plan_run
+from aeq_repro.sweep_files import SUBMITIT, SweepFiles
 from aeq_utils.errors import EXIT_BUSY, UsageError
-from aeq_utils.run_folder import LOCK_FD, RUNS, RunFileError, aside, checkpoint_step, finished, hold, read_final
+from aeq_utils.folder_lock import LOCK_FD
+from aeq_utils.run_folder import RUNS, RunFolder
 
 STOP_TIMEOUT_S = 90  # how long a stopped script may take to write its checkpoint
 REQUEUE_WAIT_S = 90  # after Slurm's SIGTERM stopped the script: the wait for submitit's requeue signal
 
 
-@dataclass
-class Attempt:
-    """What became of one start of a run's job, decided where the job ends; the ledger records it, and the
-    progress lines and the summary show it as it is."""
-    outcome: Outcome
-    how: State | None  # the run's state when the job started (None: it did not look)
-    exit: int | None = None
-    message: str = ""  # the script's last line of output, or why it did not run
-    final: dict | None = None  # a done run's final.json
-
-    def describe(self):
-        return ledger.describe({"kind": self.outcome, "exit": self.exit, "message": self.message})
-
-
 class RunJob(submitit.helpers.Checkpointable):
-    """Runs a script command in `cwd`, its output appended to `log`, holding the run folder's lock (run_folder.hold)
+    """Runs a script command in `cwd`, its output appended to `log`, holding the run folder's lock (RunFolder.hold)
     from before any rename until the script has ended, and handing it to the script. The run's state is planned
     again when the job starts (plan_run(), as the sweep's planner does), so a job that Slurm requeues resumes from
     the last checkpoint."""
@@ -55,56 +43,56 @@ class RunJob(submitit.helpers.Checkpointable):
     def name(self):
         return self.run.name
 
+    @property
+    def folder(self):
+        return RunFolder(RUNS / self.name)
+
     def start_over(self):
         """--rerun-mismatched / --rerun-failed, on the job's first start: the folder aside, the record reset."""
-        run_dir = RUNS / self.name
+        folder = self.folder
         if self.move_aside is not None:
-            if run_dir.exists():
-                os.rename(run_dir, aside(run_dir, self.move_aside))
+            if folder.path.exists():
+                os.rename(folder.path, folder.aside(self.move_aside))
             ledger.reset(self.name, f"--rerun-{self.move_aside}")
             self.move_aside = None
 
     def __call__(self):
         os.chdir(self.cwd)
-        run_dir = RUNS / self.name
+        folder = self.folder
         try:
-            lock = hold(run_dir)
+            lock = folder.hold()
         except UsageError as e:
             if e.exit_code != EXIT_BUSY:
                 raise
-            ledger.end(self.name, ledger.begin(self.name, None, checkpoint_step(run_dir), self.job), Outcome.BUSY,
-                       EXIT_BUSY, checkpoint_step(run_dir), str(e))
-            return Attempt(Outcome.BUSY, None, EXIT_BUSY, str(e))
+            step = folder.checkpoint_step()
+            return ledger.end(self.name, ledger.begin(self.name, None, step, self.job), Outcome.BUSY, EXIT_BUSY,
+                              step, str(e))
         with lock:
-            return self.attempt(run_dir, lock)
+            return self.attempt(folder, lock)
 
-    def attempt(self, run_dir, lock):
+    def attempt(self, folder, lock):
         self.start_over()
         plan = plan_run(self.run, self.planned, self.command)
         if plan.state is State.DONE:
-            return Attempt(Outcome.DONE, plan.state, 0, plan.note, read_final(run_dir))
+            return Attempt(Outcome.DONE, plan.state, exit=0, message=plan.note, final=folder.final())
         if plan.state not in TO_RUN:  # it changed since the sweep planned it: mismatched, say
-            return Attempt(Outcome.REFUSED, plan.state, None, f"found {plan.state} when its job started: {plan.note}")
+            return Attempt(Outcome.REFUSED, plan.state, message=f"found {plan.state} when its job started: {plan.note}")
         if plan.state is State.RERUN:
-            os.rename(run_dir, aside(run_dir, "failed"))  # keep what the failed attempt wrote
-        if sweep_file(self.name, "stop").exists():  # the sweep was stopped before this job started its script
-            return Attempt(Outcome.STOPPED, plan.state, None, "stopped before its script started")
-        attempt = ledger.begin(self.name, str(plan.state), checkpoint_step(run_dir), self.job)
+            os.rename(folder.path, folder.aside("failed"))  # keep what the failed attempt wrote
+        if SweepFiles(self.name).stop_request.exists():  # the sweep was stopped before this job started its script
+            return Attempt(Outcome.STOPPED, plan.state, message="stopped before its script started")
+        begun = ledger.begin(self.name, plan.state, folder.checkpoint_step(), self.job)
         rc, message, stopped = self.run_script(plan.command, plan.state, lock)
-        try:
-            done = finished(run_dir, self.planned.total_timesteps)
-        except RunFileError:
-            done = False
-        outcome = ledger.outcome(rc, message, done, stopped)
-        ledger.end(self.name, attempt, outcome, rc, checkpoint_step(run_dir), message)
+        outcome = ledger.outcome(rc, message, folder.finished(self.planned.total_timesteps), stopped)
+        ended = ledger.end(self.name, begun, outcome, rc, folder.checkpoint_step(), message)
         if outcome in (Outcome.STOPPED, Outcome.INTERRUPTED) and os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
             time.sleep(REQUEUE_WAIT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
-        return Attempt(outcome, plan.state, rc, message, read_final(run_dir) if outcome is Outcome.DONE else None)
+        return replace(ended, final=folder.final()) if outcome is Outcome.DONE else ended
 
     def run_script(self, command, how, lock):
         """(exit code, the last line of its output, whether the sweep asked it to stop)."""
         usr_sig = getattr(signal, "SIG" + JobEnvironment.USR_SIG)  # submitit's timeout and preemption signal
-        stop_file, alive = sweep_file(self.name, "stop"), sweep_file(self.name, "alive")
+        stop_file, alive = SweepFiles(self.name).stop_request, SweepFiles(self.name).heartbeat
         with open(self.log, "a") as log:
             log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}, {how}, "
                       f"OMP_NUM_THREADS={self.env.get('OMP_NUM_THREADS')}: {shlex.join(command)}\n")
@@ -154,9 +142,8 @@ class RunJob(submitit.helpers.Checkpointable):
         with open(self.log, "a") as log:
             log.write(f"=== exit {rc}, requeued by submitit\n")
         _, open_ = ledger.read(self.name)
-        for attempt in (a for a, e in open_.items() if e.get("job") == self.job):
-            ledger.end(self.name, attempt, Outcome.STOPPED, rc, checkpoint_step(RUNS / self.name),
-                       "requeued by submitit")
+        for begun in (a for a in open_.values() if a.job == self.job):
+            ledger.end(self.name, begun, Outcome.STOPPED, rc, self.folder.checkpoint_step(), "requeued by submitit")
         return submitit.helpers.DelayedSubmission(RunJob(self.run, self.command, self.cwd, self.log, self.env,
                                                          self.planned, None, self.job))
 
@@ -171,27 +158,28 @@ def ended(job, run_job):
         return job.result()
     name = run_job.name
     history, open_ = ledger.read(name)
-    mine = [a for a, e in open_.items() if e.get("job") == run_job.job]
+    mine = [a for a in open_.values() if a.job == run_job.job]
     if mine:
-        ledger.close_lost(name, mine, checkpoint_step(RUNS / name), "its job died without a report")
+        ledger.close_lost(name, mine, run_job.folder.checkpoint_step(), "its job died without a report")
         history, _ = ledger.read(name)
-    entry = next((e for e in reversed(history) if e.get("job") == run_job.job), None)
-    if entry is None:
-        return Attempt(Outcome.CRASHED, None, None, last_line(str(job.exception())))
-    final = read_final(RUNS / name) if entry["kind"] is Outcome.DONE else None  # it died after its report
-    return Attempt(entry["kind"], None, entry.get("exit"), entry.get("message") or "", final)
+    recorded = next((a for a in reversed(history) if a.job == run_job.job), None)
+    if recorded is None:
+        return Attempt(Outcome.CRASHED, None, message=last_line(str(job.exception())))
+    # the how of its plan, not the record's: as a job that returned its Attempt; it died after its report if done
+    return replace(recorded, how=None, final=run_job.folder.final() if recorded.outcome is Outcome.DONE else None)
 
 
 def stop_local(names):
     """Asks each run's job to stop its script (SIGTERM: a checkpoint, then exit 75), or not to start it."""
     for name in names:
-        sweep_file(name, "stop").touch()
+        SweepFiles(name).stop_request.touch()
 
 
 def make_job(plan, checkpoint_frequency, extra, env):
-    sweep_file(plan.run.name, "stop").unlink(missing_ok=True)  # a stop asked of an earlier sweep's job
-    return RunJob(plan.run, plan.run.command(checkpoint_frequency, extra), Path.cwd(),
-                  sweep_file(plan.run.name, "log"), env, plan.planned, plan.move_aside)
+    files = SweepFiles(plan.run.name)
+    files.stop_request.unlink(missing_ok=True)  # a stop asked of an earlier sweep's job
+    return RunJob(plan.run, plan.run.command(checkpoint_frequency, extra), Path.cwd(), files.log, env, plan.planned,
+                  plan.move_aside)
 
 
 def display(command):
@@ -215,14 +203,13 @@ def make_executor(options):
     path = os.environ.get("PYTHONPATH", "")
     if str(ROOT) not in path.split(os.pathsep):
         os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), path) if p)
-    folder = LOGS / "submitit"
     if options.executor == "local":
-        executor = submitit.AutoExecutor(folder=folder, cluster="local")
+        executor = submitit.AutoExecutor(folder=SUBMITIT, cluster="local")
         executor.update_parameters(timeout_min=10**7)  # no time limit on this machine
         return executor
     s = options.slurm
     try:
-        executor = submitit.AutoExecutor(folder=folder, cluster="slurm", slurm_max_num_timeout=s.max_num_timeout)
+        executor = submitit.AutoExecutor(folder=SUBMITIT, cluster="slurm", slurm_max_num_timeout=s.max_num_timeout)
     except RuntimeError as e:  # no srun on PATH
         raise UsageError(f"--executor slurm: {e}") from None
     optional = {"slurm_partition": s.partition, "gpus_per_node": s.gpus_per_node,

@@ -1,18 +1,42 @@
-"""Every attempt of a run, in runs/sweep/NAME.attempts.jsonl: one JSON line per event (begin, end, reset),
-appended, never rewritten; what an attempt's exit means; and the streak of failures that makes the sweep leave a
-run alone. An attempt is known by its id, never by its times: hosts' clocks differ."""
+"""Every attempt of a run, in its attempt record (runs/sweep/NAME.attempts.jsonl): one JSON line per event (begin,
+end, reset), appended, never rewritten, and read back as Attempts; the one vocabulary of a run's states and an
+attempt's outcomes, with their groups; and the streak of failures that makes the sweep leave a run alone. An
+attempt is known by its id, never by its times: hosts' clocks differ."""
 import enum
 import json
 import socket
 import time
 import uuid
+from dataclasses import dataclass, replace
 
+from aeq_repro.sweep_files import FOLDER, SweepFiles
+from aeq_utils.console import is_error_line
 from aeq_utils.errors import (EXIT_BUSY, EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED, EXIT_REQUEUE,
                               EXIT_SIGTERM)
-from aeq_utils.run_folder import RUNS, is_error_line
+from aeq_utils.run_folder import Final
 
-LOGS = RUNS / "sweep"  # the sweep's files: NAME.log, NAME.attempts.jsonl, NAME.job, NAME.lock, submitit/
 MAX_FAILURES = 3  # attempts in a row that fail without progress before the sweep leaves a run alone
+LOST = "ended without a report (its job or sweep was killed)"
+
+
+class State(enum.Enum):
+    """A run's state when the sweep plans it (or its job starts), as the counts name it."""
+    DONE = "done"
+    EXTEND = "to extend"
+    RESUME = "to resume"
+    NEW = "new"
+    RERUN = "to rerun"
+    MISMATCHED = "mismatched"
+    DIVERGED = "diverged"
+    FAILED = f"failed {MAX_FAILURES} times"
+    RUNNING = "running elsewhere"
+
+    def __str__(self):  # the name shown beside a run: done, extend, ..., failed 3 times, running
+        return self.value.removeprefix("to ") if self is not State.RUNNING else "running"
+
+
+TO_RUN = (State.EXTEND, State.RESUME, State.NEW, State.RERUN)
+STATES_BY_NAME = {str(s): s for s in State}  # how the record stores an attempt's starting state
 
 
 class Outcome(enum.Enum):
@@ -35,8 +59,35 @@ class Outcome(enum.Enum):
 COUNTED = {Outcome.CRASHED, Outcome.REFUSED, Outcome.KILLED, Outcome.TERMINATED, Outcome.LOST}
 NEUTRAL = {Outcome.DISK_FULL, Outcome.INTERRUPTED, Outcome.STOPPED, Outcome.BUSY}
 FAILED = COUNTED | {Outcome.DIVERGED}  # what makes the sweep exit 1
+RERUN_LATER = (Outcome.STOPPED, Outcome.INTERRUPTED, Outcome.BUSY)  # the same command again goes on with them
 BY_EXIT = {EXIT_REQUEUE: Outcome.STOPPED, EXIT_INTERRUPTED: Outcome.INTERRUPTED, EXIT_DIVERGED: Outcome.DIVERGED,
            EXIT_DISK_FULL: Outcome.DISK_FULL, EXIT_SIGTERM: Outcome.TERMINATED, EXIT_BUSY: Outcome.BUSY}
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One start of a run's job: begun (outcome None) or ended, as the record stores it; the progress lines and
+    the summary show it as it is."""
+    outcome: Outcome | None
+    how: State | None  # the run's state when the job started (None: it did not look)
+    id: str = ""  # "": an attempt that never started its script, so none is recorded
+    job: str | None = None  # the sweep's job that made it, requeued or not
+    start_step: int = 0
+    end_step: int = 0
+    exit: int | None = None
+    message: str = ""  # the script's last line of output, or why it did not run
+    host: str | None = None
+    final: Final | None = None  # a done run's final.json (read from its folder, not recorded)
+
+    def describe(self):
+        """One line for the outcome: its name, exit code and the last line its script printed."""
+        if self.outcome is Outcome.KILLED:
+            return self.message
+        return f"{self.outcome.value} (exit {self.exit})" + (f": {self.message}" if self.message else "")
+
+    @property
+    def progressed(self):
+        return self.end_step > self.start_step
 
 
 def outcome(exit_code, last_line, finished, stopped):
@@ -53,23 +104,19 @@ def outcome(exit_code, last_line, finished, stopped):
     return Outcome.REFUSED if is_error_line(last_line) else Outcome.CRASHED
 
 
-def path(name):
-    return LOGS / f"{name}.attempts.jsonl"
-
-
 def append(name, **event):
-    LOGS.mkdir(parents=True, exist_ok=True)
+    FOLDER.mkdir(parents=True, exist_ok=True)
     event["time"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())  # shown, never compared
-    with open(path(name), "a") as f:  # one write of one line: appends of two processes never interleave
+    with open(SweepFiles(name).attempts, "a") as f:  # one write of one line: appends never interleave
         f.write(json.dumps(event) + "\n")
 
 
 def read(name):
-    """(the ended attempts, oldest first; the open ones {id: begin event}). An attempt begun but never ended had
-    its process killed with its job or sweep, or is still running."""
-    history, open_ = [], {}
+    """(the ended attempts since the last reset, oldest first; the open ones {id: Attempt}). An attempt begun but
+    never ended had its process killed with its job or sweep, or is still running."""
+    ended, open_ = [], {}
     try:
-        lines = path(name).read_text().splitlines()
+        lines = SweepFiles(name).attempts.read_text().splitlines()
     except FileNotFoundError:
         lines = []
     for line in lines:
@@ -78,60 +125,60 @@ def read(name):
         except ValueError:  # a line cut short by a kill
             continue
         if event.get("event") == "begin":
-            open_[event["attempt"]] = event
+            open_[event["attempt"]] = Attempt(None, STATES_BY_NAME.get(event.get("how")), event["attempt"],
+                                              event.get("job"), event.get("start_step") or 0, host=event.get("host"))
         elif event.get("event") == "end":
-            entry = {**open_.pop(event["attempt"], {"start_step": 0}), **event}
-            history.append({**entry, "kind": Outcome(entry["kind"])})
-        elif event.get("event") == "reset":
-            history.append({"kind": "reset", **event})
-            open_.clear()
-    return history, open_
+            begun = open_.pop(event["attempt"], None) or Attempt(None, None, event["attempt"])
+            recorded = event.get("outcome", event.get("kind"))  # records before 2026-12 name it "kind"
+            ended.append(replace(begun, outcome=Outcome(recorded), exit=event.get("exit"),
+                                 end_step=event.get("end_step") or 0, message=event.get("message") or ""))
+        elif event.get("event") == "reset":  # --rerun-*: the run starts over, and so does its streak
+            ended, open_ = [], {}
+    return ended, open_
 
 
 def begin(name, how, start_step, job):
-    """Starts an attempt of the sweep's job `job`; returns its id."""
-    attempt = uuid.uuid4().hex[:12]
-    append(name, event="begin", attempt=attempt, job=job, how=how, start_step=start_step or 0,
-           host=socket.gethostname())
+    """Starts an attempt of the sweep's job `job` from the run's state `how`; returns it."""
+    attempt = Attempt(None, how, uuid.uuid4().hex[:12], job, start_step or 0, host=socket.gethostname())
+    append(name, event="begin", attempt=attempt.id, job=job, how=how and str(how), start_step=attempt.start_step,
+           host=attempt.host)
     return attempt
 
 
-def end(name, attempt, kind, exit_code, end_step, message):
-    """kind: the attempt's Outcome."""
-    append(name, event="end", attempt=attempt, kind=kind.value, exit=exit_code, end_step=end_step or 0,
+def end(name, begun, outcome, exit_code, end_step, message):
+    """Ends the attempt `begun` with its Outcome; returns the ended Attempt."""
+    ended = replace(begun, outcome=outcome, exit=exit_code, end_step=end_step or 0, message=message)
+    append(name, event="end", attempt=ended.id, outcome=outcome.value, exit=exit_code, end_step=ended.end_step,
            message=message)
+    return ended
 
 
-def close_lost(name, attempts, end_step, why="ended without a report (its job or sweep was killed)"):
-    for attempt in attempts:
-        end(name, attempt, Outcome.LOST, None, end_step, why)
+def lost(begun, end_step, why=LOST):
+    """The Attempt of one begun and never ended: its process was killed with its job or sweep."""
+    return replace(begun, outcome=Outcome.LOST, exit=None, end_step=end_step or 0, message=why)
+
+
+def close_lost(name, attempts, end_step, why=LOST):
+    for begun in attempts:
+        end(name, begun, Outcome.LOST, None, end_step, why)
 
 
 def reset(name, why):
-    if path(name).exists():
+    if SweepFiles(name).attempts.exists():
         append(name, event="reset", message=why)
 
 
 def failure_streak(history):
     """The attempts at the end of history that failed without getting past the step they started from."""
     n = 0
-    for entry in reversed(history):
-        progressed = entry.get("end_step", 0) > entry.get("start_step", 0)
-        if entry["kind"] in COUNTED and not progressed:
+    for attempt in reversed(history):
+        if attempt.outcome in COUNTED and not attempt.progressed:
             n += 1
-        elif not (entry["kind"] in NEUTRAL and not progressed):
+        elif not (attempt.outcome in NEUTRAL and not attempt.progressed):
             break
     return n
 
 
 def last_outcome(history):
     """The last attempt that was not neutral (None if none)."""
-    return next((e for e in reversed(history) if e["kind"] not in NEUTRAL), None)
-
-
-def describe(entry):
-    """One line for an attempt's outcome: its kind, exit code and the last line its script printed."""
-    kind, message = entry["kind"], entry.get("message") or ""
-    if kind is Outcome.KILLED:
-        return message
-    return f"{kind.value} (exit {entry.get('exit')})" + f": {message}" * bool(message)
+    return next((a for a in reversed(history) if a.outcome not in NEUTRAL), None)

@@ -10,20 +10,15 @@ from pathlib import Path
 
 from submitit.slurm.slurm import SlurmInfoWatcher
 
-from aeq_repro.ledger import LOGS
+from aeq_repro.sweep_files import CLOCK_PROBE, SweepFiles
+from aeq_utils.console import parse_status_lines
 from aeq_utils.errors import UsageError
-from aeq_utils.run_folder import last_status, open_lock, try_lock
+from aeq_utils.folder_lock import open_lock, try_lock
 
 HEARTBEAT_S, STALE_S = 30, 300  # a running job touches NAME.alive this often; older than STALE_S: dead
 # sacct states of a job that will still run (PREEMPTED is final: a requeued job shows REQUEUED, then PENDING)
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "CONFIGURING", "COMPLETING",
                      "SUSPENDED", "RESIZING", "SIGNALING", "STAGE_OUT"}
-
-
-def sweep_file(name, suffix):
-    """runs/sweep/NAME.stop (the sweep asks the job to stop), .alive (its heartbeat), .job (the executor and job
-    id), .lock, .log."""
-    return LOGS / f"{name}.{suffix}"
 
 
 class Locks:
@@ -37,7 +32,7 @@ class Locks:
         """Locks each run it can; returns the names another sweep holds. A dry run only looks."""
         elsewhere = set()
         for name in names:
-            path = sweep_file(name, "lock")
+            path = SweepFiles(name).planning_lock
             if dry_run and not path.exists():
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -63,7 +58,7 @@ class Locks:
 
 
 def write_marker(name, executor, job_id):
-    sweep_file(name, "job").write_text(json.dumps({"executor": executor, "job_id": job_id,
+    SweepFiles(name).marker.write_text(json.dumps({"executor": executor, "job_id": job_id,
                                                    "host": socket.gethostname()}))
 
 
@@ -74,7 +69,7 @@ def live_jobs(names, locked_elsewhere=(), dry_run=False):
     markers = {}
     for name in set(names) - set(live):
         with contextlib.suppress(FileNotFoundError, ValueError):
-            markers[name] = json.loads(sweep_file(name, "job").read_text())
+            markers[name] = json.loads(SweepFiles(name).marker.read_text())
     slurm = {m["job_id"] for m in markers.values() if m["executor"] == "slurm"}
     states = slurm_states(sorted(slurm)) if slurm else {}
     for name, m in markers.items():
@@ -93,13 +88,13 @@ def heartbeat_age(name, dry_run=False):
     """Seconds since the job's last heartbeat by the filesystem's clock, the one that stamped it (a dry run, which
     writes nothing, by this host's); None without."""
     try:
-        beat = sweep_file(name, "alive").stat().st_mtime
+        beat = SweepFiles(name).heartbeat.stat().st_mtime
     except FileNotFoundError:
         return None
     if dry_run:
         return time.time() - beat
-    (LOGS / ".now").touch()
-    return (LOGS / ".now").stat().st_mtime - beat
+    CLOCK_PROBE.touch()
+    return CLOCK_PROBE.stat().st_mtime - beat
 
 
 def submitit_alive(pid):
@@ -153,11 +148,11 @@ def log_tail(path, lines=15):
 def run_status(name, now=None):
     """The last [status] line the script wrote to runs/sweep/NAME.log, its fields joined by commas (with the line's
     age when it is over a minute), or None."""
-    path = sweep_file(name, "log")
+    path = SweepFiles(name).log
     try:
         with open(path, "rb") as f:
             f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))  # the end only: a log may be large
-            fields = last_status(f.read().decode(errors="replace"))
+            fields = parse_status_lines(f.read().decode(errors="replace"))
         age = (now or time.time()) - path.stat().st_mtime
     except OSError:
         return None

@@ -1,7 +1,6 @@
 """Each run's planned Args (the script's own tyro Args and check_args), the checks of the flags after --, and
 plan_run(): a run's state from its folder and attempt record, which the sweep's planner and the job both call."""
 import dataclasses
-import enum
 import importlib
 import sys
 from dataclasses import dataclass, field, replace
@@ -9,34 +8,14 @@ from pathlib import Path
 
 from aeq_repro import ledger
 from aeq_repro.grid import ROOT, VARIANTS
-from aeq_repro.ledger import Outcome
-from aeq_utils.cli import flag, parse_flags, saved_args
-from aeq_utils.errors import UsageError
+from aeq_repro.ledger import State
+from aeq_utils.errors import EXIT_USAGE, UsageError
+from aeq_utils.flags import flag, parse_flags, saved_args
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
-from aeq_utils.run_flags import FREE_ON_RESUME, contradictions
-from aeq_utils.run_folder import CHECKPOINT, FINAL, RUNS, RunFileError, aside, checkpoint_step, finished, read_final
+from aeq_utils.flags import FREE_ON_RESUME, contradictions
+from aeq_utils.run_folder import CHECKPOINT, RUNS, RunFolder
 
-EXIT_BAD_EXTRA = 2  # a flag after -- that a script of the grid does not take, or a value it refuses
 SWEEP_FIELDS = ("run_name", "exp_name", "env_id", "seed", "resume", "checkpoint_frequency")  # set per run
-
-
-class State(enum.Enum):
-    """A run's state, as the counts name it."""
-    DONE = "done"
-    EXTEND = "to extend"
-    RESUME = "to resume"
-    NEW = "new"
-    RERUN = "to rerun"
-    MISMATCHED = "mismatched"
-    DIVERGED = "diverged"
-    FAILED = f"failed {ledger.MAX_FAILURES} times"
-    RUNNING = "running elsewhere"
-
-    def __str__(self):  # the name shown beside a run: done, extend, ..., failed 3 times, running
-        return self.value.removeprefix("to ") if self is not State.RUNNING else "running"
-
-
-TO_RUN = (State.EXTEND, State.RESUME, State.NEW, State.RERUN)
 
 
 def script_module(script):
@@ -57,7 +36,7 @@ def fields_named(extra, script, sweep_flags=()):
             name = name[3:]
         if name not in types:
             hint = " (a flag of the sweep: put it before --)" if flag(name) in sweep_flags else ""
-            raise UsageError(f"{a.split('=', 1)[0]} after --: {script} has no such flag{hint}", EXIT_BAD_EXTRA)
+            raise UsageError(f"{a.split('=', 1)[0]} after --: {script} has no such flag{hint}", EXIT_USAGE)
         named[name] = a.split("=", 1)[0]
     return named
 
@@ -76,7 +55,7 @@ def variant_args(run, checkpoint_frequency, extra, sweep_flags=()):
         return parse_flags(script_module(run.script).Args, run.command(checkpoint_frequency, extra)[2:])
     except UsageError as e:
         raise UsageError(f"the flags after -- do not parse for {run.script} ({run.variant}): {e}",
-                         EXIT_BAD_EXTRA) from None
+                         EXIT_USAGE) from None
 
 
 def planned_args(runs, checkpoint_frequency, extra, sweep_flags=()):
@@ -96,49 +75,48 @@ def planned_args(runs, checkpoint_frequency, extra, sweep_flags=()):
                     script_module(run.script).check_args(args)
                 except UsageError as e:  # each of its problems on its own line
                     raise UsageError("\n".join(f"{run.script} refuses the planned run {run.name}: {problem}"
-                                                for problem in str(e).splitlines()), EXIT_BAD_EXTRA) from None
+                                                for problem in str(e).splitlines()), EXIT_USAGE) from None
             planned[run.name] = args
     return planned
 
 
-def show(value):
+def flag_value(value):
+    """A flag's value as given on a command line (a tuple's items apart by spaces)."""
     return " ".join(map(str, value)) or "(none)" if isinstance(value, (list, tuple)) else str(value)
 
 
-def folder_state(run_dir, planned):
-    """(state, note) of the folder against the planned Args: new, rerun, mismatched, done, extend or resume."""
+def folder_state(folder, planned):
+    """(state, note) of the RunFolder against the planned Args: new, rerun, mismatched, done, extend or resume."""
+    run_dir = folder.path
     if not run_dir.exists():
         return State.NEW, ""
-    has_checkpoint = (run_dir / CHECKPOINT).exists()
-    if not has_checkpoint and not (run_dir / FINAL).exists():  # failed before its first checkpoint
-        return State.RERUN, f"moving the failed {run_dir} to {aside(run_dir, 'failed')}"
+    if folder.left_nothing():
+        return State.RERUN, f"moving the failed {run_dir} to {folder.aside('failed')}"
     try:
         saved = saved_args(type(planned), run_dir, type(planned).__module__)  # the script's name: aeq_td3
     except UsageError as e:
         return State.MISMATCHED, str(e)
-    differ = [f"{flag(k)} {show(old)} in the run, {show(new)} planned"
+    has_checkpoint = folder.checkpoint_file.exists()
+    differ = [f"{flag(k)} {flag_value(old)} in the run, {flag_value(new)} planned"
               + (" (a run's budget only grows)" if k == "total_timesteps" else "")
               for k, old, new in contradictions(saved, planned, run_dir.name)]
     total, run_total = planned.total_timesteps, saved.total_timesteps
-    try:
-        done = finished(run_dir, run_total)
-    except RunFileError:  # an unreadable final.json: the checkpoint, if any, resumes the run
-        done = False
+    done = folder.finished(run_total)  # an unreadable final.json is not: the checkpoint, if any, resumes the run
     if not differ and done and total > run_total and not has_checkpoint:
         differ = [f"--total-timesteps {run_total} in the run, {total} planned, and no {CHECKPOINT} to extend it from"]
     if differ:
         return State.MISMATCHED, "; ".join(differ)
     if done and total == run_total:
-        final = read_final(run_dir)
-        return State.DONE, f"final score {final['final_score']:.1f} at step {final['global_step']}"
+        final = folder.final()
+        return State.DONE, f"final score {final.final_score:.1f} at step {final.global_step}"
     if not done and not has_checkpoint:
-        return State.RERUN, f"moving the unfinished {run_dir} (no {CHECKPOINT}) to {aside(run_dir, 'failed')}"
-    changes = [f"{flag(k)} {show(getattr(planned, k))} (was {show(getattr(saved, k))})"
+        return State.RERUN, f"moving the unfinished {run_dir} (no {CHECKPOINT}) to {folder.aside('failed')}"
+    changes = [f"{flag(k)} {flag_value(getattr(planned, k))} (was {flag_value(getattr(saved, k))})"
                for k in FREE_ON_RESUME[1:] if getattr(saved, k) != getattr(planned, k)]
     also = f", with {', '.join(changes)}" if changes else ""
     if done:
         return State.EXTEND, f"from {run_total} to {total} steps{also}"
-    step = checkpoint_step(run_dir)
+    step = folder.checkpoint_step()
     return State.RESUME, f"at step {step if step is not None else '?'} of {total}{also}"
 
 
@@ -158,36 +136,36 @@ def plan_run(run, planned, command, live=None, rerun_mismatched=False, rerun_fai
     """The run's state, in this order: running (`live`: a description, or None); done or mismatched (the folder
     against the plan); diverged or failed 3 times (its attempt record); extend, resume, rerun or new. The
     sweep's planner calls it, and each run's job again when it starts (a requeued job resumes)."""
-    name, run_dir = run.name, RUNS / run.name
+    name, folder = run.name, RunFolder(RUNS / run.name)
+    run_dir = folder.path
     if live is not None:
         return Plan(run, State.RUNNING, live)
-    state, note = folder_state(run_dir, planned)
+    state, note = folder_state(folder, planned)
     if state is State.DONE:
         return Plan(run, state, note)
     if state is State.MISMATCHED:
         if not rerun_mismatched:
             return Plan(run, state, note + " (--rerun-mismatched moves it aside and starts it again)")
         return Plan(run, State.RERUN, f"--rerun-mismatched ({note}), moving {run_dir} to "
-                                      f"{aside(run_dir, 'mismatched')}", planned, command, "mismatched")
+                                      f"{folder.aside('mismatched')}", planned, command, "mismatched")
     history, open_ = ledger.read(name)
     if open_:  # never reported, and not live: killed together with its job or sweep
-        step = checkpoint_step(run_dir)
+        step = folder.checkpoint_step()
         if not dry_run:
-            ledger.close_lost(name, open_, step)
-        history += [{**e, "kind": Outcome.LOST, "exit": None, "end_step": step or 0,
-                     "message": "ended without a report (its job or sweep was killed)"} for e in open_.values()]
+            ledger.close_lost(name, open_.values(), step)
+        history += [ledger.lost(begun, step) for begun in open_.values()]
     last, streak = ledger.last_outcome(history), ledger.failure_streak(history)
-    if last is not None and last["kind"] is Outcome.DIVERGED or streak >= ledger.MAX_FAILURES:
-        diverged = last["kind"] is Outcome.DIVERGED
-        why = ledger.describe(last) if diverged else f"failed {streak} times, the last: {ledger.describe(last)}"
+    if last is not None and last.outcome is ledger.Outcome.DIVERGED or streak >= ledger.MAX_FAILURES:
+        diverged = last.outcome is ledger.Outcome.DIVERGED
+        why = last.describe() if diverged else f"failed {streak} times, the last: {last.describe()}"
         if not rerun_failed:
             return Plan(run, State.DIVERGED if diverged else State.FAILED,
                         f"{why}; left alone (--rerun-failed starts it again from step 0)")
-        moving = f", moving {run_dir} to {aside(run_dir, 'failed')}" if run_dir.exists() else ""
+        moving = f", moving {run_dir} to {folder.aside('failed')}" if run_dir.exists() else ""
         return Plan(run, State.RERUN, f"--rerun-failed after it {why}{moving}", planned, command, "failed")
     if streak:
         note += (f" (failed {'once' if streak == 1 else f'{streak} times'} without progress, the last: "
-                 f"{ledger.describe(last)}; left alone after {ledger.MAX_FAILURES})")
+                 f"{last.describe()}; left alone after {ledger.MAX_FAILURES})")
     if state in (State.EXTEND, State.RESUME):
         # the budget given explicitly: on --resume an absent flag keeps the run's
         given = any(a == "--total-timesteps" or a.startswith("--total-timesteps=") for a in command)

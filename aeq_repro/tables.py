@@ -2,7 +2,7 @@
 interval from MIN_SEEDS_FOR_INTERVAL seeds on), the paper's cell beside them, as markdown, CSV or JSON."""
 import csv
 import io
-from collections import defaultdict
+from collections import defaultdict, namedtuple
 from pathlib import Path
 
 import numpy as np
@@ -18,20 +18,21 @@ CONFIDENCE_LEVEL = 0.95
 # interval is then about the seeds' [min, max] (and at fewer than 4 the IQM is the plain mean). The seeds' range
 # is shown instead, named as such.
 MIN_SEEDS_FOR_INTERVAL = 5
+PaperCell = namedtuple("PaperCell", ("table", "steps", "mean", "std"))  # a row of paper_results.csv
 
 
 def paper_results():
-    """{(env name without version, algorithm): [(table, steps, mean, std), ...]}"""
+    """{(env name without version, algorithm): [PaperCell, ...]}"""
     rows = defaultdict(list)
     with open(PAPER_RESULTS, newline="") as f:
         for r in csv.DictReader(f):
             rows[(r["env"].split("-")[0], r["algorithm"])].append(
-                (int(r["table"]), int(r["steps"]), float(r["mean"]), float(r["std"])))
+                PaperCell(int(r["table"]), int(r["steps"]), float(r["mean"]), float(r["std"])))
     return rows
 
 
 def paper_cell(paper, env_id, exp_name, steps):
-    """The paper's (table, steps, mean, std) for the row: the variant's paper row and table where grid.VARIANTS
+    """The paper's PaperCell for the row: the variant's paper row and table where grid.VARIANTS
     names them (SAC-2M is Table 1's SAC), else the table closest in steps of those that have the row (SAC is a
     row of Tables 1 and 2), and None where that table has no cell for the env (a 10k-step SAC on Hopper is Table
     2's row, which has no Hopper: Table 1's 2M-step Hopper cell is no reference for it). Paper envs are -v2, ours
@@ -39,11 +40,11 @@ def paper_cell(paper, env_id, exp_name, steps):
     variant = VARIANTS.get(exp_name)
     row = variant.paper if variant and variant.paper else exp_name
     tables = [r for (_, name), rows in paper.items() if name == row for r in rows
-              if variant is None or variant.table is None or r[0] == variant.table]
+              if variant is None or variant.table is None or r.table == variant.table]
     if not tables:
         return None
-    table = min(tables, key=lambda r: abs(r[1] - steps))[0]
-    return next((r for r in paper.get((env_id.split("-")[0], row), []) if r[0] == table), None)
+    table = min(tables, key=lambda r: abs(r.steps - steps)).table
+    return next((r for r in paper.get((env_id.split("-")[0], row), []) if r.table == table), None)
 
 
 def iqm_with_ci(scores):

@@ -11,7 +11,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from aeq_utils.run_folder import BIAS_COLUMNS, CsvLog
+from aeq_utils.atomic_files import CsvLog
+from aeq_utils.run_folder import BIAS_COLUMNS
 from aeq_utils.sim_state import set_sim_state
 
 BIAS_SEED_OFFSET = 200  # the meter's generator is seeded with the run's seed + this
@@ -41,7 +42,7 @@ class _BiasMeter:
 
     def record(self, global_step, agent, rb, writer):
         stats = bias_statistics(*self.measure(agent, rb))
-        self.log.write([[global_step, *stats.values()]])
+        self.log.write([{"global_step": global_step, **stats}])
         for name, value in stats.items():
             writer.add_scalar(f"bias/{name}", value, global_step)
         self.measurements, self.last = self.measurements + 1, (global_step, stats)

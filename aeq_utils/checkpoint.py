@@ -6,7 +6,6 @@ own variables and every global RNG; it is written atomically. The envs are rebui
 episode (`EpisodeRecorder`). SIGTERM and Ctrl-C stop the loop after a whole step, with a checkpoint when they
 are on (`Stop`).
 """
-import os
 import pickle
 import random
 import signal
@@ -18,8 +17,10 @@ import torch
 
 from aeq_utils.device import device_name
 from aeq_utils.errors import UsageError
-from aeq_utils.run_flags import FREE_ON_RESUME
-from aeq_utils.run_folder import CHECKPOINT, warn, write_atomically
+from aeq_utils.flags import FREE_ON_RESUME
+from aeq_utils.atomic_files import write_atomically
+from aeq_utils.console import warn
+from aeq_utils.run_folder import CHECKPOINT, RunFolder
 
 
 class Stop:
@@ -43,7 +44,7 @@ class Stop:
         if cls.resume is None:
             return (f"interrupted: the logs and evaluations.csv written so far are kept in {cls.folder}; the run "
                     "cannot be resumed, it wrote no checkpoints (--checkpoint-frequency K would have allowed it)")
-        if not os.path.exists(os.path.join(cls.folder, CHECKPOINT)):
+        if not RunFolder(cls.folder).checkpoint_file.exists():
             return "interrupted again, before the first checkpoint: the run cannot be resumed"
         return f"interrupted again: the previous checkpoint is kept; continue with: {cls.resume}"
 
@@ -157,10 +158,19 @@ def save_checkpoint(path, state):
     write_atomically(path, lambda f: torch.save(state, f), tensor_bytes(state))
 
 
+def saved_step(path):
+    """The global step of the checkpoint at `path` (memory-mapped: cheap even for a large buffer), or None when it
+    cannot be read."""
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
+    except Exception:
+        return None
+
+
 def load_checkpoint(run_dir, args, script):
     """The run's checkpoint, refused if another script wrote it or it was made with other flags."""
-    path = os.path.join(run_dir, CHECKPOINT)
-    if not os.path.isfile(path):
+    path = RunFolder(run_dir).checkpoint_file
+    if not path.is_file():
         raise UsageError(f"--resume {run_dir}: no {CHECKPOINT} there (the run had --checkpoint-frequency 0, "
                          "or stopped before its first checkpoint)")
     try:

@@ -5,7 +5,8 @@ steps into familiarity.csv. Neither changes the run it measures.
 import torch
 
 from aeq_utils.bias import BIAS_SEED_OFFSET
-from aeq_utils.run_folder import BIAS, FAMILIARITY, FAMILIARITY_COLUMNS, CsvLog
+from aeq_utils.atomic_files import CsvLog
+from aeq_utils.run_folder import FAMILIARITY_COLUMNS, RunFolder
 
 
 class FamiliarityTracker:
@@ -24,8 +25,8 @@ class FamiliarityTracker:
 
     def record(self, global_step, rb):
         added, counts, c_max = rb.slots(self.indices)
-        self.log.write([[global_step, index, k, c, (c - 1) / c_max if c >= 1 else 0.0]
-                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
+        self.log.write([{"global_step": global_step, "index": index, "transition": k, "count": c,
+                         "familiarity": (c - 1) / c_max if c >= 1 else 0.0} for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
 
 
 class Instruments:
@@ -36,9 +37,9 @@ class Instruments:
         self.meter = self.tracker = None
         if args.bias_eval_frequency:
             self.meter = meter_class(args.env_id, args.bias_eval_states, args.gamma, args.seed + BIAS_SEED_OFFSET,
-                                     f"{run_dir}/{BIAS}", **meter_options)
+                                     RunFolder(run_dir).bias_file, **meter_options)
         if args.track_indices:
-            self.tracker = FamiliarityTracker(args.track_indices, f"{run_dir}/{FAMILIARITY}")
+            self.tracker = FamiliarityTracker(args.track_indices, RunFolder(run_dir).familiarity_file)
         self.components = {} if self.meter is None else {"bias_meter": self.meter}  # what a checkpoint saves
 
     def maybe_record(self, step, agent, rb, run):

@@ -12,7 +12,7 @@ import copy
 
 import torch
 
-from aeq_utils.run_folder import warn
+from aeq_utils.console import warn
 
 # a comparison in float64 of quantities that meet fewer than 10,000 roundings each (a 3-layer MLP and its backward
 # on 9 rows): any real difference (another activation, a normalisation) is many orders above this

@@ -8,11 +8,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aeq_utils.cli import make_env_quietly
+from aeq_utils.checks import make_env_quietly
 from aeq_utils.errors import UsageError
 
-FLOAT, INT64 = 4, 8  # bytes
-HIDDEN = 256  # the stock critics' width (CriticEnsemble's hidden_sizes)
 CGROUP_FILES = (("memory.max", "memory.current"),  # cgroup v2: "max" where there is no limit
                 ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes"))  # v1
 
@@ -30,15 +28,23 @@ def cpu_available(meminfo="/proc/meminfo", cgroup="/sys/fs/cgroup"):
     return min(found) if found else None
 
 
-def footprint(args, obs_dim, act_dim):
-    """[(flag, what, bytes)] of the large allocations, in the order a run makes them."""
-    n, inputs = args.num_q, obs_dim + act_dim
-    critic = inputs * HIDDEN + HIDDEN + HIDDEN * HIDDEN + HIDDEN + HIDDEN + 1  # parameters per critic
-    return [("buffer_size", "the replay buffer", args.buffer_size * ((2 * obs_dim + act_dim + 2) * FLOAT + INT64)),
+def footprint(args, obs_dim, act_dim, critic_class, buffer_class):
+    """[(flag, what, bytes)] of the large allocations, in the order a run makes them, from the script's own
+    CriticEnsemble and ReplayBuffer built on the meta device (shapes without memory)."""
+    buffer = buffer_class(args.buffer_size, obs_dim, act_dim, device="meta")
+    with torch.device("meta"):
+        critic = critic_class(args.num_q, obs_dim, act_dim)
+    # a tensor that is no view of another (the buffer's named fields are views of its one storage)
+    buffer_bytes = sum(t.numel() * t.element_size() for t in vars(buffer).values()
+                       if isinstance(t, torch.Tensor) and t._base is None)
+    parameter = next(critic.parameters()).element_size()
+    return [("buffer_size", "the replay buffer", buffer_bytes),
             # online and target parameters, their gradients and Adam's two moments
-            ("num_q", "the critic ensemble with its target and Adam's state", 5 * n * critic * FLOAT),
-            # the two hidden layers' activations of every critic, kept for the backward pass
-            ("batch_size", "one update's critic activations", 2 * n * args.batch_size * HIDDEN * FLOAT)]
+            ("num_q", "the critic ensemble with its target and Adam's state",
+             5 * sum(p.numel() for p in critic.parameters()) * parameter),
+            # the hidden layers' activations of every critic, kept for the backward pass
+            ("batch_size", "one update's critic activations",
+             args.num_q * args.batch_size * sum(critic.sizes["hidden_sizes"]) * parameter)]
 
 
 def size(n):
@@ -49,9 +55,9 @@ def size(n):
     return f"{n:.1f} TB"
 
 
-def check_fits(args, device):
+def check_fits(args, device, critic_class, buffer_class):
     """UsageError (exit 1) naming the first flag whose allocation, with those before it, exceeds the memory
-    available on `device`."""
+    available on `device`; the classes: the script's CriticEnsemble and ReplayBuffer."""
     device = torch.device(device)
     if device.type == "cuda":
         available, where = torch.cuda.mem_get_info(device)[0], f"GPU ({torch.cuda.get_device_name(device)})"
@@ -63,7 +69,7 @@ def check_fits(args, device):
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     env.close()
     total = 0
-    for name, what, needed in footprint(args, obs_dim, act_dim):
+    for name, what, needed in footprint(args, obs_dim, act_dim, critic_class, buffer_class):
         total += needed
         if total > available:
             before = f", beside {size(total - needed)} for the sizes before it" if total > needed else ""

@@ -8,11 +8,10 @@ kept until it does, and dropped if the run stops at a bad input. A warning that 
 anyway (an unstable simulation makes the losses NaN, which stops the run with its own message).
 """
 import contextlib
-import os
 
 import mujoco
 
-from aeq_utils.run_folder import MUJOCO_WARNINGS
+from aeq_utils.run_folder import RunFolder
 
 
 class MujocoWarnings:
@@ -35,8 +34,8 @@ class MujocoWarnings:
             f.writelines(f"MuJoCo warning: {m.strip()}\n" for m in messages)
 
     def into(self, run_dir):
-        """From now on, into run_dir's MUJOCO_WARNINGS, starting with the warnings held so far."""
-        self.path = os.path.join(run_dir, MUJOCO_WARNINGS)
+        """From now on, into run_dir's mujoco_warnings.txt, starting with the warnings held so far."""
+        self.path = RunFolder(run_dir).mujoco_warnings_file
         if self.pending:
             self.write(self.pending)
         self.pending = []

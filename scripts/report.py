@@ -13,7 +13,7 @@ seeds on (below: the seeds' range, so named). Unfinished runs are left out, and 
 left out)`); --include-unfinished counts them. A run with a non-finite return is left out, with a warning. The
 table goes to stdout; --out DIR also writes DIR/results.md and a figure per table and figure of the paper the runs
 have (docs/reproducing.md lists them). The code is in
-aeq_repro/ (runs, tables, figures), aeq_utils/run_folder.py and theory/measured.py.
+aeq_repro/ (report_runs, run_files, tables, figures), aeq_utils/run_folder.py and theory/measured.py.
 """
 import argparse
 import json
@@ -54,8 +54,9 @@ def main(argv=None):
                         help="refuse (exit 1) runs that repeat a seed of their configuration, instead of keeping "
                              "the newest try in its row")
     args = parser.parse_args(argv)
-    from aeq_repro.runs import group_runs, load_runs
+    from aeq_repro.report_runs import group_runs, load_runs
     from aeq_repro.tables import csv_table, markdown_table, results_table
+    from aeq_utils.console import error_lines
     from aeq_utils.errors import UsageError
 
     try:
@@ -69,7 +70,7 @@ def main(argv=None):
             args.json.write_text(json.dumps({"cells": cells}, indent=1))
             print(f"wrote {args.json}", file=sys.stderr)
     except (UsageError, OSError) as e:  # OSError: an --out or --json that cannot be written
-        sys.exit(f"error: {e}")
+        sys.exit(error_lines(e))  # exit 1 (EXIT_ERROR)
     print(markdown_table(cells) if args.format == "markdown" else csv_table(cells), end="")
 
 

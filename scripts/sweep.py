@@ -7,14 +7,14 @@
     python scripts/sweep.py --table 2 --executor slurm --slurm.partition gpu --slurm.timeout-min 720
 
 `--help` lists the options; docs/reproducing.md explains the states, the failures and Slurm. The code is in
-aeq_repro/ (aeq_repro.cli).
+aeq_repro/ (aeq_repro.sweep_cli).
 """
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # aeq_repro, aeq_utils and the scripts
 try:
-    from aeq_repro.cli import main
+    from aeq_repro.sweep_cli import main
 except ModuleNotFoundError as e:
     sys.exit(f"error: {Path(__file__).resolve().parent.parent} is not a whole checkout of this repository ({e})")
 

@@ -48,8 +48,9 @@ MUTANTS = {
         "familiarity = 0.95 * (1.0 - torch.rand_like(q_mean))",
         ["tests/test_target.py::test_rf_draws_f_uniform_on_0_1_per_row"]),
     "final.json kept when a resume starts": (
-        "aeq_utils/runs.py", 'for stale in (folder.FINAL, f"{folder.CHECKPOINT}.tmp"):',
-        'for stale in (f"{folder.CHECKPOINT}.tmp",):',
+        "aeq_utils/training_run.py",
+        'for stale in (self.folder.final_file, Path(f"{self.folder.checkpoint_file}.tmp")):',
+        'for stale in (Path(f"{self.folder.checkpoint_file}.tmp"),):',
         ["tests/test_checkpoint.py::test_a_resume_of_a_finished_run_that_crashes_leaves_no_final_json"]),
     "the N - 1 standard deviation made N": (
         "aeq_td3.py", "sigma = next_q.std(dim=1, correction=1)", "sigma = next_q.std(dim=1, correction=0)",
@@ -61,31 +62,31 @@ MUTANTS = {
         "aeq_repro/tables.py", "CONFIDENCE_LEVEL = 0.95", "CONFIDENCE_LEVEL = 0.90",
         ["tests/test_report.py::test_the_iqm_interval_is_a_95_percent_percentile_bootstrap_of_the_iqm"]),
     "no warning for a cell of two library versions": (
-        "aeq_repro/runs.py", "if len(libraries) > 1:", "if False:",
+        "aeq_repro/report_runs.py", "if len(libraries) > 1:", "if False:",
         ["tests/test_report.py::test_a_cell_of_runs_under_other_library_versions_is_pooled_and_said"]),
     "a resume under other versions recorded as if nothing changed": (
-        "aeq_utils/run_folder.py", "if before == now:", "if True:",
+        "aeq_utils/versions.py", "if before == now:", "if True:",
         ["tests/test_checkpoint.py::test_a_resume_under_other_library_versions_warns_and_records_them"]),
     "the report keeps the oldest try of a seed": (
-        "aeq_repro/runs.py", "max(range(len(countable)), key=times.__getitem__)",
+        "aeq_repro/report_runs.py", "max(range(len(countable)), key=times.__getitem__)",
         "min(range(len(countable)), key=times.__getitem__)",
         ["tests/test_report.py::test_a_seed_tried_twice_reports_the_newest_try_in_one_warning_and_strict_refuses"]),
     "a crashed newer try kept over the finished older one": (
-        "aeq_repro/runs.py", "countable = [r for r in tries if include_unfinished or r.finished] or tries",
+        "aeq_repro/report_runs.py", "countable = [r for r in tries if include_unfinished or r.finished] or tries",
         "countable = tries",
         ["tests/test_report.py::test_a_crashed_newer_try_leaves_the_finished_older_one_in_its_row"]),
     "a non-finite return averaged into its cell": (
-        "aeq_repro/runs.py", "if len(nonfinite):", "if False:",
+        "aeq_repro/report_runs.py", "if len(nonfinite):", "if False:",
         ["tests/test_report.py::test_a_non_finite_return_leaves_its_run_out_of_its_cell_and_the_figures"]),
     "no warning for a cell of runs on two machines": (
-        "aeq_repro/runs.py", "if len(machines) > 1:", "if False:",
+        "aeq_repro/report_runs.py", "if len(machines) > 1:", "if False:",
         ["tests/test_report.py::"
          "test_a_cell_of_runs_made_on_other_machines_is_said_and_old_runs_without_a_machine_load"]),
     "an edited layers left to the fused kernel": (
         "aeq_utils/kernels.py", "if critics[0].fused and not fused_matches_layers(critics[0]):", "if False:",
         ["tests/test_ensemble.py::test_a_run_with_an_edited_layers_and_the_kernel_left_on_trains_layers_as_written"]),
     "a saved model without its sizes": (
-        "aeq_utils/runs.py", '"sizes": sizes}', '"sizes": {}}',
+        "aeq_utils/training_run.py", '"sizes": sizes}', '"sizes": {}}',
         ["tests/test_newcomer.py::test_a_model_of_a_changed_width_reloads_from_its_own_file"]),
     "the dry run's learning steps at the random phase's rate": (
         "aeq_repro/estimate.py", "random * random_s + learning * learning_s", "(random + learning) * random_s",

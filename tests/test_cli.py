@@ -275,14 +275,14 @@ def test_bad_input_in_a_real_process_is_one_line_and_exit_1(script_name, tiny_ar
 def test_a_warning_tyro_prints_on_a_good_parse_reaches_stderr(algo, monkeypatch, capsys):
     # parse_flags captures tyro's stderr to turn a parse error into one line; a good parse must not swallow it
     import tyro
-    from aeq_utils import cli
+    from aeq_utils import flags
 
     def warn_and_parse(*a, **k):
         print("tyro warning: something to know", file=sys.stderr)
         return "parsed"
 
     monkeypatch.setattr(tyro, "cli", warn_and_parse)
-    assert cli.parse_flags(algo.Args, []) == "parsed"
+    assert flags.parse_flags(algo.Args, []) == "parsed"
     assert "tyro warning: something to know" in capsys.readouterr().err
 
 

@@ -13,7 +13,7 @@ from dataclasses import fields
 import pytest
 
 import aeq_td3
-from aeq_utils.cli import parse_flags
+from aeq_utils.flags import parse_flags
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
 from aeq_utils.run_folder import MUJOCO_WARNINGS
 from conftest import ROOT, _find_run_dir, main_in_process, subprocess_env, tiny_args_for

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from aeq_repro import figures, runs as report_runs, tables
+from aeq_repro import figures, report_runs, tables
 from aeq_repro.grid import VARIANTS
-from aeq_utils import run_folder
-from aeq_utils.run_flags import FREE_ON_RESUME
+from aeq_utils import console, run_folder
+from aeq_utils.flags import FREE_ON_RESUME
 
 ROOT = Path(__file__).resolve().parent.parent
 REPORT = ROOT / "scripts" / "report.py"
@@ -654,21 +654,61 @@ def test_the_reports_help_loads_no_torch():
     assert "usage:" in proc.stdout
 
 
-def test_only_run_folder_spells_the_run_folders_file_names():
-    """Issue 26: each fact of the run folder has one owner. A file name or line prefix spelled again in code
-    elsewhere (a string that is the name, or a path ending in it) would go on reading the old name after
-    run_folder.py renames it; messages may name the files in prose."""
-    names = {run_folder.ARGS, run_folder.EVALUATIONS, run_folder.FINAL, run_folder.CHECKPOINT, run_folder.BIAS,
-             run_folder.FAMILIARITY, run_folder.MUJOCO_WARNINGS, run_folder.STATUS.strip()}
+# the owner of each file name: run_folder.py a run folder's, sweep_files.py runs/sweep/'s, console.py the [status] line
+OWNED_NAMES = {"aeq_utils/run_folder.py": {run_folder.ARGS, run_folder.EVALUATIONS, run_folder.FINAL, run_folder.CHECKPOINT,
+                                           run_folder.BIAS, run_folder.FAMILIARITY, run_folder.MUJOCO_WARNINGS,
+                                           run_folder.VIDEOS, ".lock", ".cleanrl_model"},
+               "aeq_repro/sweep_files.py": {"sweep", "submitit", ".now", ".log", ".attempts.jsonl", ".alive", ".job",
+                                            ".stop", ".lock"},
+               "aeq_utils/console.py": {console.STATUS.strip()}}
+# the keys of final.json and args.json (run_folder.py's; the checkpoint's loop has a wall_time_s of its own) and of a
+# checkpoint (checkpoint.py's) that no other module reads
+OWNED_KEYS = {"aeq_utils/run_folder.py": {"final_score", "wall_time_s", "versions", "started"},
+              "aeq_utils/training_run.py": {"wall_time_s"}, "aeq_utils/checkpoint.py": {"rng"}}
+ROW, ROWS = {"row", "line", "fields", "r"}, {"rows", "lines", "eval_rows", "evaluations"}  # a CSV row, a list of them
+
+
+def by_position(node):
+    """Whether `node` reads a CSV row's field by its position: row[1], eval_rows[-1][0]."""
+    index = node.slice.operand if isinstance(node.slice, ast.UnaryOp) else node.slice
+    if not (isinstance(index, ast.Slice) or isinstance(index, ast.Constant) and isinstance(index.value, int)):
+        return False
+    of = node.value
+    if isinstance(of, ast.Subscript):  # an element of a list of rows
+        return (getattr(of.value, "id", None) or getattr(of.value, "attr", None)) in ROWS
+    return getattr(of, "id", None) in ROW
+
+
+def project_sources():
     folders = ("aeq_utils", "aeq_repro", "scripts", "theory", "benchmarks")
-    sources = [ROOT / "aeq_td3.py", ROOT / "aeq_sac.py"] + [p for f in folders for p in (ROOT / f).glob("*.py")]
-    spelled = []
+    return [ROOT / "aeq_td3.py", ROOT / "aeq_sac.py"] + [p for f in folders for p in (ROOT / f).glob("*.py")]
+
+
+def test_only_the_owners_spell_the_run_folders_and_the_sweeps_file_names_or_read_their_layouts():
+    """Issues 26 and 35: each fact of a run folder and of runs/sweep/ has one owner module. A file name spelled again
+    elsewhere (a string that is the name, or a path or an f-string's part ending in it), a key of args.json, final.json
+    or a checkpoint read raw, or a CSV row read by position would go on reading the old layout after its owner changes
+    it; messages may name the files in prose."""
+    found = []
+    sources = project_sources()
     for path in sources:
-        if path.name == "run_folder.py":
-            continue
+        where = str(path.relative_to(ROOT))
+        names = set().union(*(v for k, v in OWNED_NAMES.items() if k != where)) - OWNED_NAMES.get(where, set())
+        keys = set().union(*(v for k, v in OWNED_KEYS.items() if k != where)) - OWNED_KEYS.get(where, set())
         tree = ast.parse(path.read_text())
         docstrings = {id(node.value) for node in ast.walk(tree) if isinstance(node, ast.Expr)}  # Args' field docs too
-        spelled += [f"{path.relative_to(ROOT)}:{node.lineno}: {name}" for node in ast.walk(tree)
-                    if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
-                    for name in names if node.value.strip() == name or node.value.endswith("/" + name)]
-    assert len(sources) > 20 and not spelled, spelled
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+                found += [f"{where}:{node.lineno}: spells {name}" for name in names
+                          if node.value.strip() == name or node.value.endswith("/" + name)]
+            key = None
+            if isinstance(node, ast.Subscript) and isinstance(node.slice, ast.Constant):
+                key = node.slice.value
+            elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get"
+                  and node.args and isinstance(node.args[0], ast.Constant)):
+                key = node.args[0].value
+            if key in keys:
+                found.append(f"{where}:{node.lineno}: reads the key {key!r}")
+            if isinstance(node, ast.Subscript) and by_position(node):
+                found.append(f"{where}:{node.lineno}: a CSV row's field by position")
+    assert len(sources) > 30 and not found, found

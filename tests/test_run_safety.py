@@ -21,7 +21,7 @@ import pytest
 import torch
 
 import prestarted
-from aeq_utils import checkpoint, errors, memory, run_folder, runs
+from aeq_utils import checkpoint, console, errors, folder_lock, memory, run_folder, training_run
 from conftest import DEADLINE_S, ROOT, TINY_ARGS, run_main, subprocess_env
 
 STATUS = re.compile(r"^\[status\] step (\d+)/(\d+) \((\d+)%\)  ([\d.]+) steps/s  ETA (\S+) \((.+)\)  last eval (.+)$")
@@ -184,8 +184,8 @@ def test_a_taken_default_name_gets_a_suffix_even_when_runs_race(tmp_path, monkey
 
     def start():
         barrier.wait()
-        name, _, lock = run_folder.make_folder(None, run_folder.default_name("Pendulum-v1", "aeq_td3", 1))
-        names.append(name)
+        folder, lock = run_folder.RunFolder.make(None, run_folder.default_name("Pendulum-v1", "aeq_td3", 1))
+        names.append(folder.name)
         lock.close()
 
     threads = [threading.Thread(target=start) for _ in range(8)]
@@ -292,7 +292,7 @@ def test_a_filesystem_without_file_locks_stops_a_run_in_one_line(td3, tmp_path, 
     def no_locks(f, operation):
         raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
 
-    monkeypatch.setattr(run_folder.fcntl, "flock", no_locks)
+    monkeypatch.setattr(folder_lock.fcntl, "flock", no_locks)
     assert main_in_process(td3, [*TINY_ARGS, "--run-name", "r"], tmp_path, monkeypatch) == 1
     assert one_error_line(capsys).startswith("error: cannot lock runs/r.lock (Function not implemented): run from a "
                                              "folder whose filesystem has file locks")
@@ -313,7 +313,7 @@ def test_a_lock_path_that_is_a_folder_or_cannot_be_opened_stops_a_run_in_one_lin
             raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
         return opened(path, *args, **kwargs)
 
-    monkeypatch.setattr(run_folder, "open", not_permitted, raising=False)
+    monkeypatch.setattr(folder_lock, "open", not_permitted, raising=False)
     assert main_in_process(td3, [*TINY_ARGS, "--run-name", "r"], tmp_path, monkeypatch) == 1
     assert one_error_line(capsys) == ("error: cannot open the lock file runs/r.lock (Permission denied): make it "
                                       "writable or remove it")
@@ -341,9 +341,9 @@ def test_a_size_that_cannot_fit_is_refused_before_anything_is_written(algo, flag
 def test_the_sizes_of_a_paper_run_fit_this_machine(algo):
     """The paper's settings (a 1e6 buffer, 10 critics, batch 256) need well under the 2 GB any test machine has."""
     args = algo.Args(env_id="Hopper-v5")
-    needed = sum(size for _, _, size in memory.footprint(args, 11, 3))
+    needed = sum(size for _, _, size in memory.footprint(args, 11, 3, algo.CriticEnsemble, algo.ReplayBuffer))
     assert needed < 2e9 and needed < memory.cpu_available()
-    memory.check_fits(args, "cpu")  # no refusal
+    memory.check_fits(args, "cpu", algo.CriticEnsemble, algo.ReplayBuffer)  # no refusal
 
 
 def test_the_memory_available_is_the_smallest_of_the_kernel_and_the_cgroup(tmp_path):
@@ -380,11 +380,11 @@ def test_a_run_without_a_terminal_prints_a_status_line_at_each_evaluation(algo, 
 
 
 def test_status_lines_come_every_few_minutes_between_evaluations(td3, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(runs, "STATUS_EVERY_S", 0.0)  # "every few minutes", made every step
+    monkeypatch.setattr(training_run, "STATUS_EVERY_S", 0.0)  # "every few minutes", made every step
     assert main_in_process(td3, [*TINY_ARGS, "--eval-frequency", "200"], tmp_path, monkeypatch) == 0
     steps = [int(m[1]) for m in map(STATUS.match, capsys.readouterr().out.splitlines()) if m]
     assert steps[:3] == [1, 2, 3] and steps[-1] == 200 and len(steps) >= 200
-    assert run_folder.status_line(10, 50, 2.0, "learning phase", None).endswith("ETA 0:00:20 (learning phase)  "
+    assert console.status_line(10, 50, 2.0, "learning phase", None).endswith("ETA 0:00:20 (learning phase)  "
                                                                                  "last eval -")
 
 

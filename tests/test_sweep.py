@@ -21,11 +21,11 @@ from types import SimpleNamespace
 import pytest
 
 import prestarted
-from aeq_repro import cli, execute, grid as grid_module, jobs, ledger, live, plan
+from aeq_repro import execute, grid as grid_module, jobs, ledger, live, plan, sweep_cli, sweep_files
 from aeq_repro.ledger import Outcome
-from aeq_utils import run_folder
+from aeq_utils import folder_lock, run_folder
 from aeq_utils.errors import EXIT_DISK_FULL, EXIT_REQUEUE
-from aeq_utils.run_flags import FREE_ON_RESUME
+from aeq_utils.flags import FREE_ON_RESUME
 from tests.conftest import ROOT, TINY_ARGS, subprocess_env, with_default_sigint
 
 SWEEP = ROOT / "scripts" / "sweep.py"
@@ -208,13 +208,13 @@ def test_a_local_run_sees_the_gpus_the_sweep_sees(tmp_path, monkeypatch, visible
     else:
         monkeypatch.setenv("CUDA_VISIBLE_DEVICES", visible)
     args = SimpleNamespace(executor="local", jobs=1)
-    ledger.LOGS.mkdir(parents=True)
+    sweep_files.FOLDER.mkdir(parents=True)
     show = [sys.executable, "-c", "import os; print('seen:', os.environ.get('CUDA_VISIBLE_DEVICES'))"]
-    job = jobs.RunJob(grid_module.GridRun("x", "TD3", 1), show, tmp_path, ledger.LOGS / "x.log", jobs.job_env(args),
+    job = jobs.RunJob(grid_module.GridRun("x", "TD3", 1), show, tmp_path, sweep_files.FOLDER / "x.log", jobs.job_env(args),
                       plan.script_module("aeq_td3.py").Args())
     attempt = jobs.make_executor(args).submit(job).result()
     assert attempt.outcome is Outcome.CRASHED and attempt.exit == 0  # no training script: no final.json
-    assert f"seen: {visible}" in (ledger.LOGS / "x.log").read_text()
+    assert f"seen: {visible}" in (sweep_files.FOLDER / "x.log").read_text()
 
 
 def test_wait_until_fails_at_its_deadline():
@@ -229,7 +229,7 @@ def test_wait_until_fails_at_its_deadline():
 def sweep_main(argv, capsys):
     """sweep.main in this process: (exit code, stdout, stderr)."""
     try:
-        cli.main([str(a) for a in argv])
+        sweep_cli.main([str(a) for a in argv])
         code = 0
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else 1
@@ -279,7 +279,7 @@ def plan_of(argv, dry_run=True):
         argv.insert(argv.index("--") if "--" in argv else len(argv), "--dry-run")
     locks = live.Locks()
     try:
-        return {e.run.name: e for e in cli.prepare(argv, locks)[2]}
+        return {e.run.name: e for e in sweep_cli.prepare(argv, locks)[2]}
     finally:
         locks.release()
 
@@ -292,7 +292,7 @@ def write_folder(argv, final=None, checkpoint=None, **changes):
     entry = next(iter(plan_of(argv).values()))
     run = entry.run
     saved = {**json.loads(json.dumps(dataclasses.asdict(entry.planned))), "resume": None, **changes}
-    folder = ledger.RUNS / run.name
+    folder = run_folder.RUNS / run.name
     folder.mkdir(parents=True)
     (folder / "args.json").write_text(json.dumps({"script": Path(run.script).stem, "args": saved}))
     (folder / "evaluations.csv").write_text("global_step,return_mean,return_std,length_mean\n100,1.0,0.0,10\n")
@@ -352,7 +352,7 @@ def test_a_run_with_other_flags_is_mismatched_and_left_alone(tmp_path, monkeypat
     code, out, _ = sweep_main(argv, capsys)  # for real: it starts nothing, and says why
     assert code == 0 and f"left alone: {NAME} (mismatched: {named}" in out
     assert "0 done now" in out and "left alone: 1 mismatched" in out
-    assert not (ledger.LOGS / f"{NAME}.log").exists() and folder.exists()
+    assert not (sweep_files.FOLDER / f"{NAME}.log").exists() and folder.exists()
 
     entry = plan_of([*argv[:len(TD3_ARGS)], "--rerun-mismatched", *argv[len(TD3_ARGS):]])[NAME]
     assert str(entry.state) == "rerun" and f"moving runs/{NAME} to runs/{NAME}.mismatched-1" in entry.note
@@ -398,7 +398,7 @@ def test_a_finished_run_without_a_checkpoint_cannot_be_extended(tmp_path, monkey
 
 
 def test_a_folder_whose_args_json_lacks_a_new_field_takes_its_default(tmp_path, monkeypatch):
-    """As the script's own --resume does (aeq_utils.cli.saved_args): a run made before a field existed."""
+    """As the script's own --resume does (aeq_utils.flags.saved_args): a run made before a field existed."""
     monkeypatch.chdir(tmp_path)
     folder = write_folder(TD3_ARGS, checkpoint=100)
     saved = json.loads((folder / "args.json").read_text())
@@ -416,9 +416,9 @@ def test_a_folder_without_args_json_is_no_run_to_trust(tmp_path, monkeypatch):
 
 
 def test_the_sweep_and_the_report_judge_a_folder_finished_alike(tmp_path, monkeypatch):
-    """One rule (run_folder.finished): final.json at the budget in args.json. The sweep's done is the report's
+    """One rule (RunFolder.finished): final.json at the budget in args.json. The sweep's done is the report's
     counted, for each way a folder can end."""
-    from aeq_repro.runs import read_run
+    from aeq_repro.report_runs import read_run
 
     monkeypatch.chdir(tmp_path)
     folder = write_folder(TD3_ARGS, checkpoint=2_000_000)
@@ -431,7 +431,7 @@ def test_the_sweep_and_the_report_judge_a_folder_finished_alike(tmp_path, monkey
         final.unlink(missing_ok=True)
         if text is not None:
             final.write_text(text)
-        judged[case] = (plan_of(TD3_ARGS)[NAME].state is plan.State.DONE, read_run(folder, False).finished)
+        judged[case] = (plan_of(TD3_ARGS)[NAME].state is plan.State.DONE, read_run(run_folder.RunFolder(folder), False).finished)
     assert judged == {"final.json at the budget": (True, True), "final.json short of the budget": (False, False),
                       "final.json unreadable": (False, False), "no final.json": (False, False)}
 
@@ -457,7 +457,7 @@ def test_a_sweeps_job_beside_a_hand_started_resume_of_its_run_leaves_it_alone(tm
     assert f"busy     {NAME}  not run: runs/{NAME} is being written by pid {by_hand.pid} on " in out, out
     assert "0 failed, 0 diverged, 0 out of disk space, 1 busy" in out
     history, open_ = ledger.read(NAME)
-    assert not open_ and history[-1]["kind"] is Outcome.BUSY and ledger.failure_streak(history) == 0
+    assert not open_ and history[-1].outcome is Outcome.BUSY and ledger.failure_streak(history) == 0
     assert by_hand.communicate(timeout=240) and by_hand.returncode == 0
     assert str(plan_of([*first, "--total-timesteps", "400"])[NAME].state) == "done"  # the resume finished it
 
@@ -490,7 +490,7 @@ def test_each_exit_of_a_script_has_one_outcome(code, message, finished, stopped,
 
 
 def write_history(name, *entries, open_attempt=None):
-    ledger.path(name).unlink(missing_ok=True)
+    sweep_files.SweepFiles(name).attempts.unlink(missing_ok=True)
     for kind, start, end in entries:
         ledger.end(name, ledger.begin(name, "resume", start, "job"), Outcome(kind), 1, end, f"error: {kind} here")
     if open_attempt is not None:
@@ -517,7 +517,7 @@ def test_a_run_failing_without_progress_is_left_alone_after_three_attempts(tmp_p
     entry = plan_of([*TD3_ARGS, "--rerun-failed"])[NAME]
     assert str(entry.state) == "rerun" and entry.move_aside == "failed" and f"runs/{NAME}.failed-1" in entry.note
     jobs.make_job(entry, 100, [], {}).start_over()
-    assert not (ledger.RUNS / NAME).exists() and str(plan_of(TD3_ARGS)[NAME].state) == "new"  # record starts over
+    assert not (run_folder.RUNS / NAME).exists() and str(plan_of(TD3_ARGS)[NAME].state) == "new"  # record starts over
 
 
 def test_a_finished_run_is_done_whatever_its_record_says(tmp_path, monkeypatch):
@@ -526,7 +526,7 @@ def test_a_finished_run_is_done_whatever_its_record_says(tmp_path, monkeypatch):
     write_folder(TD3_ARGS, final=2_000_000, checkpoint=2_000_000)
     write_history(NAME, ("diverged", 100, 100))
     assert str(plan_of(TD3_ARGS)[NAME].state) == "done"
-    (ledger.RUNS / NAME / "final.json").unlink()
+    (run_folder.RUNS / NAME / "final.json").unlink()
     assert str(plan_of(TD3_ARGS)[NAME].state) == "diverged"
 
 
@@ -540,7 +540,7 @@ def test_an_attempt_that_never_reported_counts_as_a_failure(tmp_path, monkeypatc
     assert ledger.read(NAME)[1]  # a dry run writes nothing: still open
     plan_of(TD3_ARGS, dry_run=False)
     history, open_ = ledger.read(NAME)
-    assert not open_ and history[-1]["kind"] is Outcome.LOST
+    assert not open_ and history[-1].outcome is Outcome.LOST
 
 
 @pytest.mark.slow
@@ -577,13 +577,13 @@ def test_a_full_disk_stops_the_launches_of_that_call(tmp_path, monkeypatch, caps
     full = [sys.executable, "-c", "import sys; print('error: cannot write checkpoint.pt: no space left on device');"
                                   " sys.exit(74)"]
     monkeypatch.setattr(jobs, "make_job", lambda entry, frequency, extra, env: jobs.RunJob(
-        entry.run, full, Path.cwd(), ledger.LOGS / f"{entry.run.name}.log", env, entry.planned))
+        entry.run, full, Path.cwd(), sweep_files.FOLDER / f"{entry.run.name}.log", env, entry.planned))
     code, out, err = sweep_main([*TINY_SWEEP, "--seeds", "1", "2", "3"], capsys)
     assert code == EXIT_DISK_FULL, out + err
     assert "disk full (error: cannot write checkpoint.pt: no space left on device): not starting the 2 remaining" in out
     assert "0 failed, 0 diverged, 1 out of disk space, 0 busy, 2 stopped or not started" in out
-    assert [p.name for p in ledger.LOGS.glob("*.log")] == ["Hopper-v5__TD3__1.log"]
-    assert ledger.read("Hopper-v5__TD3__1")[0][-1]["kind"] is Outcome.DISK_FULL
+    assert [p.name for p in sweep_files.FOLDER.glob("*.log")] == ["Hopper-v5__TD3__1.log"]
+    assert ledger.read("Hopper-v5__TD3__1")[0][-1].outcome is Outcome.DISK_FULL
     assert str(plan_of([*TINY_SWEEP, "--seeds", "1"])["Hopper-v5__TD3__1"].state) == "new"  # retried by the next call
 
 
@@ -595,8 +595,8 @@ STATUS = "[status] step 12000/50000 (24%)  38.2 steps/s  ETA 0:16:35  last eval 
 
 def test_the_last_status_line_of_a_log_is_read(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    ledger.LOGS.mkdir(parents=True)
-    log = ledger.LOGS / "x.log"
+    sweep_files.FOLDER.mkdir(parents=True)
+    log = sweep_files.FOLDER / "x.log"
     log.write_text("=== 2025-01-01 on host, fresh, ...\n[status] step 5000/50000 (10%)  40.0 steps/s  ETA 0:18:45  "
                    "last eval -\nsome warning\n" + STATUS + "\n" + "x" * 70000 + "\n")
     assert live.run_status("x") is None  # the last 64 kB only: a huge log is not read whole
@@ -612,12 +612,13 @@ def test_the_last_status_line_of_a_log_is_read(tmp_path, monkeypatch):
 
 def test_the_sweep_prints_every_running_runs_status(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    ledger.LOGS.mkdir(parents=True)
-    (ledger.LOGS / "a.log").write_text(STATUS + "\n")
+    sweep_files.FOLDER.mkdir(parents=True)
+    (sweep_files.FOLDER / "a.log").write_text(STATUS + "\n")
     progress = execute.Progress(2, status_every=3600)
     progress.status(["a", "b"])  # not due yet
     assert capsys.readouterr().out == ""
-    progress.status(["a", "b"], force=True)
+    progress.last_status_time -= 3600  # now due
+    progress.status(["a", "b"])
     progress.bar.close()
     out = capsys.readouterr().out
     assert "status   a  step 12000/50000 (24%), 38.2 steps/s, ETA 0:16:35, last eval 1234.5 at step 10000" in out
@@ -704,11 +705,11 @@ def test_ctrl_c_stops_the_runs_with_a_checkpoint_and_the_same_command_resumes_th
     assert f"=== exit {EXIT_REQUEUE}" in (runs / "sweep" / "Hopper-v5__TD3__1.log").read_text()
     monkeypatch.chdir(tmp_path)  # the record's path is relative, as the sweep's
     history, open_ = ledger.read("Hopper-v5__TD3__1")
-    assert not open_ and history[-1]["kind"] is Outcome.STOPPED and history[-1]["end_step"] > 0
+    assert not open_ and history[-1].outcome is Outcome.STOPPED and history[-1].end_step > 0
 
     import torch
     step = torch.load(runs / "Hopper-v5__TD3__1" / "checkpoint.pt", weights_only=True)["global_step"]
-    assert 100 <= step < 100_000 and history[-1]["end_step"] == step
+    assert 100 <= step < 100_000 and history[-1].end_step == step
     dry = run_sweep(args, tmp_path, dry_run=True)
     lines = dry.stdout.splitlines()
     resume = lines.index(f"# resume: Hopper-v5__TD3__1: at step {step} of 100000")
@@ -834,8 +835,8 @@ def test_a_failed_sacct_stops_the_sweep(tmp_path, fake_slurm, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     for key in ("PATH", "FAKE_SLURM"):
         monkeypatch.setenv(key, env[key])
-    ledger.LOGS.mkdir(parents=True)
-    (ledger.LOGS / "Hopper-v5__TD3__1.job").write_text(json.dumps({"executor": "slurm", "job_id": "1234_0",
+    sweep_files.FOLDER.mkdir(parents=True)
+    (sweep_files.FOLDER / "Hopper-v5__TD3__1.job").write_text(json.dumps({"executor": "slurm", "job_id": "1234_0",
                                                                  "host": "x"}))
     (record / "states").write_text("1234_0|RUNNING|node1\n")
     (record / "sacct_fails").touch()
@@ -846,7 +847,7 @@ def test_a_failed_sacct_stops_the_sweep(tmp_path, fake_slurm, monkeypatch, capsy
         assert err.startswith("error: sacct failed (exit 1: sacct: error: Slurm accounting storage is disabled): "
                               "cannot tell whether the Slurm jobs of earlier sweeps still run")
         assert len(err.strip().splitlines()) == 1
-    assert not list(record.glob("job*.sh")) and not (ledger.LOGS / "submitit").exists()  # nothing submitted
+    assert not list(record.glob("job*.sh")) and not (sweep_files.FOLDER / "submitit").exists()  # nothing submitted
     (record / "sacct_fails").unlink()
     code, out, err = sweep_main(["--dry-run", *argv], capsys)
     assert code == 0 and "# running: Hopper-v5__TD3__1: running on Slurm (job 1234_0)" in out, out + err
@@ -941,7 +942,7 @@ def test_planning_a_halfcheetah_run_prints_no_mujoco_warning_and_writes_no_log(t
     monkeypatch.chdir(tmp_path)
     argv = ["--script", "aeq_td3.py", "--env-ids", "HalfCheetah-v5", "--variants", "TD3", "--seeds", "1", "--dry-run",
             "--", "--total-timesteps", "1000", "--learning-starts", "100", "--eval-frequency", "100"]
-    cli.main(argv)
+    sweep_cli.main(argv)
     out, err = capfd.readouterr()
     assert "# new: HalfCheetah-v5__TD3__1" in out
     assert "WARNING" not in out + err and not (tmp_path / "MUJOCO_LOG.TXT").exists()
@@ -958,7 +959,7 @@ def test_a_run_another_sweep_has_planned_is_left_alone(tmp_path, monkeypatch, ca
     finally:
         first.release()
     assert code == 0 and f"left alone: {NAME} (running: planned or run by another sweep" in out, out + err
-    assert not (ledger.LOGS / f"{NAME}.log").exists() and not (ledger.RUNS / NAME).exists()
+    assert not (sweep_files.FOLDER / f"{NAME}.log").exists() and not (run_folder.RUNS / NAME).exists()
 
 
 def test_a_filesystem_without_file_locks_stops_the_sweep_in_one_line(tmp_path, monkeypatch, capsys):
@@ -968,17 +969,17 @@ def test_a_filesystem_without_file_locks_stops_the_sweep_in_one_line(tmp_path, m
     def no_locks(f, operation):
         raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
 
-    monkeypatch.setattr(run_folder.fcntl, "flock", no_locks)
+    monkeypatch.setattr(folder_lock.fcntl, "flock", no_locks)
     code, out, err = sweep_main([*TD3_ARGS, "--", *TINY_EXTRA[2:]], capsys)
     assert code == 1 and err.startswith(f"error: cannot lock runs/sweep/{NAME}.lock (Function not implemented)")
-    assert len(err.strip().splitlines()) == 1 and out == "" and not (ledger.RUNS / NAME).exists()
+    assert len(err.strip().splitlines()) == 1 and out == "" and not (run_folder.RUNS / NAME).exists()
 
 
 def test_a_sweep_lock_path_that_is_a_folder_stops_the_sweep_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    (ledger.LOGS / f"{NAME}.lock").mkdir(parents=True)
+    (sweep_files.FOLDER / f"{NAME}.lock").mkdir(parents=True)
     code, out, err = sweep_main([*TD3_ARGS, "--", *TINY_EXTRA[2:]], capsys)
-    assert (code, out) == (1, "") and not (ledger.RUNS / NAME).exists()
+    assert (code, out) == (1, "") and not (run_folder.RUNS / NAME).exists()
     assert err.splitlines() == [f"error: the lock file runs/sweep/{NAME}.lock is a folder: remove it (it holds "
                                 "nothing a run needs)"]
 
@@ -1023,14 +1024,14 @@ def test_a_stop_before_the_script_started_is_not_missed(tmp_path, monkeypatch):
     """Ctrl-C right after a submit: the job has not written its pid file yet; it must not start the script
     (which ignores SIGINT and would train to the end) once the sweep asked it to stop."""
     monkeypatch.chdir(tmp_path)
-    ledger.LOGS.mkdir(parents=True)
+    sweep_files.FOLDER.mkdir(parents=True)
     started = tmp_path / "started"
     command = [sys.executable, "-c", f"open({str(started)!r}, 'w')"]
-    job = jobs.RunJob(grid_module.GridRun("Hopper-v5", "TD3", 1), command, tmp_path, ledger.LOGS / f"{NAME}.log", {},
+    job = jobs.RunJob(grid_module.GridRun("Hopper-v5", "TD3", 1), command, tmp_path, sweep_files.FOLDER / f"{NAME}.log", {},
                       plan.script_module("aeq_td3.py").Args())
     jobs.stop_local([NAME])  # before the job's pid file exists
     assert job().outcome is Outcome.STOPPED
-    assert not started.exists() and not (ledger.RUNS / NAME).exists()
+    assert not started.exists() and not (run_folder.RUNS / NAME).exists()
 
 
 def test_a_local_run_on_another_host_is_live_while_its_heartbeat_is(tmp_path, monkeypatch, capsys):
@@ -1039,14 +1040,14 @@ def test_a_local_run_on_another_host_is_live_while_its_heartbeat_is(tmp_path, mo
     monkeypatch.chdir(tmp_path)
     write_folder(TD3_ARGS, checkpoint=100)
     ledger.begin(NAME, "resume", 100, "job")  # the attempt the other host's job opened
-    (ledger.LOGS / f"{NAME}.job").write_text(json.dumps({"executor": "local", "job_id": "4242",
+    (sweep_files.FOLDER / f"{NAME}.job").write_text(json.dumps({"executor": "local", "job_id": "4242",
                                                          "host": "another-host"}))
-    (ledger.LOGS / f"{NAME}.alive").touch()
+    (sweep_files.FOLDER / f"{NAME}.alive").touch()
     code, out, _ = sweep_main([*TD3_ARGS, "--dry-run"], capsys)
     assert f"# running: {NAME}: in a sweep on another-host (pid 4242" in out, out
-    assert not (ledger.LOGS / ".now").exists()  # a dry run writes nothing, not even to read the filesystem's clock
+    assert not (sweep_files.FOLDER / ".now").exists()  # a dry run writes nothing, not even to read the filesystem's clock
     stale = time.time() - 2 * live.STALE_S
-    os.utime(ledger.LOGS / f"{NAME}.alive", (stale, stale))
+    os.utime(sweep_files.FOLDER / f"{NAME}.alive", (stale, stale))
     code, out, _ = sweep_main([*TD3_ARGS, "--dry-run"], capsys)
     assert f"# resume: {NAME}: at step 100 of 2000000 (failed once without progress, the last: lost" in out, out
 
@@ -1079,7 +1080,7 @@ def test_a_dry_run_gives_each_runs_expected_time_from_its_steps_left_and_the_tot
             "2", "--jobs", "2", "--checkpoint-frequency", "100", "--dry-run", "--", "--total-timesteps", "3000",
             "--learning-starts", "1000", "--eval-frequency", "300"]
     (tmp_path / "runs" / "Hopper-v5__TD3__2").mkdir(parents=True)  # stopped at step 2000 of 3000
-    run_folder.write_args(tmp_path / "runs" / "Hopper-v5__TD3__2", "aeq_td3", dataclasses.asdict(
+    run_folder.RunFolder(tmp_path / "runs" / "Hopper-v5__TD3__2").write_args("aeq_td3", dataclasses.asdict(
         plan_of(argv[:-1] + ["300"])["Hopper-v5__TD3__2"].planned), [], None)
     torch.save({"global_step": 2000}, tmp_path / "runs" / "Hopper-v5__TD3__2" / "checkpoint.pt")
     code, out, err = sweep_main(argv, capsys)

@@ -8,9 +8,8 @@ from aeq_repro import live
 from aeq_repro.execute import run_plans
 from aeq_repro.grid import VARIANTS, expand
 from aeq_repro.plan import plan_run, planned_args
-from aeq_utils.cli import flag, parse_flags
 from aeq_utils.errors import UsageError
-from aeq_utils.run_folder import error_lines
+from aeq_utils.flags import flag, parse_flags
 
 
 @dataclass
@@ -89,7 +88,7 @@ def main(argv=None):
         try:
             o, extra, plans, not_run = prepare(argv, locks)
         except UsageError as e:
-            print(error_lines(e), file=sys.stderr)
+            print(e.lines(), file=sys.stderr)
             sys.exit(e.exit_code)
         return run_plans(o, plans, not_run, extra, locks)
     finally:

@@ -1,10 +1,11 @@
 """The scripts' `Run`: their run folder made (or the --resume one taken) and held, and what a run writes into it
-(TensorBoard, evaluations.csv, args.json, final.json, the checkpoint) through aeq_utils/run_folder.py.
+(TensorBoard, evaluations.csv, args.json, final.json, the checkpoint) through its RunFolder.
 
 The scripts' train() makes a `Run`, hands it the components a checkpoint saves (`start`), then calls one method
 per piece of the loop: `log_episode`, `record` (a step's update statistics), `log_training`, `evaluation_due` /
 `log_evaluation`, `maybe_checkpoint`, and `finish`.
 """
+import datetime
 import os
 import sys
 import time
@@ -16,13 +17,16 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from aeq_utils import run_folder as folder
+from aeq_utils.atomic_files import write_atomically
 from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore_training_state, save_checkpoint,
                                   tensor_bytes, to_device, training_state)
+from aeq_utils.console import status_line
 from aeq_utils.device import machine
 from aeq_utils.errors import Stopped, TrainingDiverged
 from aeq_utils.memory import check_fits
 from aeq_utils.mujoco_warnings import mujoco_warnings_into
+from aeq_utils.run_folder import SCORE_WINDOW, Evaluation, Final, RunFolder, default_name, score, score_steps
+from aeq_utils.versions import recorded_versions
 
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
@@ -57,34 +61,34 @@ def resume_line(step, total, eval_frequency):
     return line
 
 
-def curve_line(eval_rows):
+def curve_line(evaluations):
     """The evaluations' rise in one line: the first, the best and the last, each with its step."""
-    (first_step, first), (last_step, last) = eval_rows[0][:2], eval_rows[-1][:2]
-    best_step, best = max((row[:2] for row in eval_rows), key=lambda row: row[1])
-    return (f"evaluation return: first {first:.1f} (step {first_step}), best {best:.1f} (step {best_step}), "
-            f"last {last:.1f} (step {last_step})")
+    first, last = evaluations[0], evaluations[-1]
+    best = max(evaluations, key=lambda e: e.return_mean)
+    return (f"evaluation return: first {first.return_mean:.1f} (step {first.global_step}), best {best.return_mean:.1f}"
+            f" (step {best.global_step}), last {last.return_mean:.1f} (step {last.global_step})")
 
 
 class Run:
     """runs/{run_name}: made here (never shared with another run), or the --resume folder with its checkpoint; in
-    both, held by this process alone (run_folder.hold) until the run ends."""
+    both, held by this process alone (RunFolder.hold) until the run ends."""
 
-    def __init__(self, args, script, device):
+    def __init__(self, args, script, device, critic_class, buffer_class):
+        """The classes: the script's CriticEnsemble and ReplayBuffer, whose sizes check_fits measures."""
         self.args, self.script, self.device, self.ckpt = args, script, device, None
-        check_fits(args, device)  # a size the machine cannot hold, refused before anything is allocated or written
+        # a size the machine cannot hold, refused before anything is allocated or written
+        check_fits(args, device, critic_class, buffer_class)
         if args.resume is None:
-            self.name, self.dir, self.lock = folder.make_folder(
-                args.run_name, folder.default_name(args.env_id, args.exp_name, args.seed))
+            self.folder, self.lock = RunFolder.make(args.run_name, default_name(args.env_id, args.exp_name, args.seed))
         else:
-            self.dir = Path(args.resume)
-            self.name, self.lock = self.dir.name, folder.hold(self.dir)
-        self.video_folder = self.dir / folder.VIDEOS  # --capture-video's
+            self.folder = RunFolder(args.resume)
+            self.lock = self.folder.hold()
+        self.dir, self.name, self.video_folder = self.folder.path, self.folder.name, self.folder.videos
         self.closers = [self.lock.close]  # what __exit__ closes, last opened first: the lock last
         try:
             if args.resume is not None:
                 self.ckpt = load_checkpoint(self.dir, args, script)
-                for instrument_csv in (folder.BIAS, folder.FAMILIARITY):  # they append: drop what came after it
-                    folder.keep_rows_through(self.dir / instrument_csv, self.ckpt["global_step"])
+                self.folder.keep_instrument_rows_through(self.ckpt["global_step"])  # they append
             self.closers.append(mujoco_warnings_into(self.dir).detach)  # not the console, nor MUJOCO_LOG.TXT
             if args.track:
                 import wandb
@@ -109,15 +113,16 @@ class Run:
         Stop.resume = f"python {script} --resume {self.dir}" if args.checkpoint_frequency else None
         if self.ckpt is not None:
             self.start_step, loop = restore_training_state(self.ckpt, self.components, device)
-            obs, self.eval_rows, self.nonfinite = loop["obs"].cpu().numpy(), loop["evaluations"], loop["nonfinite"]
+            obs, self.nonfinite = loop["obs"].cpu().numpy(), loop["nonfinite"]
+            self.eval_rows = [Evaluation(*row) for row in loop["evaluations"]]  # plain lists in the checkpoint
             wall_time = loop["wall_time_s"]
             # a checkpoint of commit 38c59f2 or before (the scripts alone) kept only TD3's last actor loss
             self.latest = loop.get("latest", {} if loop.get("actor_loss") is None else
                                    {"losses/actor_loss": loop["actor_loss"]})
-            for stale in (folder.FINAL, f"{folder.CHECKPOINT}.tmp"):
-                (self.dir / stale).unlink(missing_ok=True)
-            last_eval = self.eval_rows[-1] if self.eval_rows else None
-            relog = {"eval/return_mean": last_eval[1]} if last_eval and last_eval[0] == self.start_step else {}
+            for stale in (self.folder.final_file, Path(f"{self.folder.checkpoint_file}.tmp")):
+                stale.unlink(missing_ok=True)
+            last = self.eval_rows[-1] if self.eval_rows else None
+            relog = {"eval/return_mean": last.return_mean} if last and last.global_step == self.start_step else {}
             relog.update(instruments.scalars_at(self.start_step))
             self.writer = resume_tensorboard(self.dir, self.start_step, relog)
             self.closers.append(self.writer.close)
@@ -128,17 +133,20 @@ class Run:
             self.writer.add_text("hyperparameters",
                                  "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
-        resumed_at = self.start_step if self.ckpt is not None else None
-        started = folder.read_args(self.dir).get("started") if resumed_at is not None else folder.utc_now()
-        folder.write_args(self.dir, self.script, asdict(replace(args, resume=None)),
-                          folder.recorded_versions(self.dir, machine(device), resumed_at), started)
-        self.evaluations = folder.CsvLog(self.dir / folder.EVALUATIONS, folder.EVALUATION_COLUMNS, self.eval_rows)
+        # "started": when the run started fresh (UTC), kept on resume (the report keeps the newest of a seed's tries)
+        resumed_at, started, history = None, datetime.datetime.now(datetime.timezone.utc).isoformat(), []
+        if self.ckpt is not None:
+            saved = self.folder.read_args()  # checked by flags.resume_args
+            resumed_at, started, history = self.start_step, saved.started, saved.versions or []
+        versions = recorded_versions(history, machine(device), resumed_at)
+        self.folder.write_args(self.script, asdict(replace(args, resume=None)), versions, started)
+        self.evaluations = self.folder.evaluations_log(self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,
                              total=args.total_timesteps, disable=not sys.stdout.isatty(), mininterval=1.0)
         self.closers.append(self.progress.close)
-        self.last_status = time.monotonic()
-        self.phase_start = (self.start_step, self.last_status)  # the step and time the speed is measured from
+        self.last_status_time = time.monotonic()
+        self.phase_start = (self.start_step, self.last_status_time)  # the step and time the speed is measured from
         return obs
 
     def steps(self):
@@ -148,7 +156,7 @@ class Run:
             if global_step == self.args.learning_starts:  # the learning phase's speed, measured from here
                 self.phase_start = (global_step, time.monotonic())
             yield global_step
-            if self.progress.disable and time.monotonic() - self.last_status >= STATUS_EVERY_S:
+            if self.progress.disable and time.monotonic() - self.last_status_time >= STATUS_EVERY_S:
                 self.print_status(global_step + 1)
 
     def print_status(self, step):
@@ -156,9 +164,10 @@ class Run:
         rate = (step - self.phase_start[0]) / max(now - self.phase_start[1], 1e-9)
         basis = ("learning phase" if step > self.args.learning_starts
                  else "at the random phase's speed: learning steps are slower")
-        print(folder.status_line(step, self.args.total_timesteps, rate, basis,
-                                 self.eval_rows[-1] if self.eval_rows else None), flush=True)
-        self.last_status = now
+        last = self.eval_rows[-1] if self.eval_rows else None
+        print(status_line(step, self.args.total_timesteps, rate, basis,
+                          last and (last.global_step, last.return_mean)), flush=True)
+        self.last_status_time = now
 
     def log_episode(self, global_step, episode):
         """RecordEpisodeStatistics' info of an episode that ended at this step (None if none did)."""
@@ -200,8 +209,8 @@ class Run:
         return True
 
     def log_evaluation(self, step, returns, lengths):
-        self.eval_rows.append([step, float(returns.mean()), float(returns.std()), float(lengths.mean())])
-        self.evaluations.write([self.eval_rows[-1]])
+        self.eval_rows.append(Evaluation(step, float(returns.mean()), float(returns.std()), float(lengths.mean())))
+        self.evaluations.write([self.eval_rows[-1]._asdict()])
         self.writer.add_scalar("eval/return_mean", returns.mean(), step)
         if self.progress.disable:
             self.print_status(step)
@@ -212,9 +221,10 @@ class Run:
         stopping = Stop.requested  # read once: a signal landing after this is handled after the next step
         if checkpoint_due(step, self.args, stopping):
             self.writer.flush()  # the logs up to the checkpoint are on disk before it is
-            loop = {"obs": torch.as_tensor(obs), "evaluations": self.eval_rows, "nonfinite": self.nonfinite,
+            loop = {"obs": torch.as_tensor(obs), "evaluations": [list(e) for e in self.eval_rows],
+                    "nonfinite": self.nonfinite,
                     "latest": self.latest, "wall_time_s": time.time() - self.start_time}
-            save_checkpoint(self.dir / folder.CHECKPOINT,
+            save_checkpoint(self.folder.checkpoint_file,
                             training_state(self.script, step, self.args, self.components, loop, self.device))
         if stopping:
             raise Stopped(step, stopping, Stop.resume)
@@ -225,20 +235,20 @@ class Run:
         it rebuilds from the file alone. final.json, written last, marks the run done."""
         args = self.args
         self.check_finite(args.total_timesteps)
-        final_score = folder.score(row[1] for row in self.eval_rows)
+        final_score = score(e.return_mean for e in self.eval_rows)
         self.writer.add_scalar("eval/final_score", final_score, args.total_timesteps)
         print(curve_line(self.eval_rows))
-        print(f"final score (mean of the last {len(self.eval_rows[-folder.SCORE_WINDOW:])} evaluations, "
-              f"{folder.score_steps(row[0] for row in self.eval_rows)}): {final_score:.2f}")
+        print(f"final score (mean of the last {len(self.eval_rows[-SCORE_WINDOW:])} evaluations, "
+              f"{score_steps(e.global_step for e in self.eval_rows)}): {final_score:.2f}")
         if args.save_model:
-            model_path = self.dir / folder.model_file(args.exp_name)
+            model_path = self.folder.model_file(args.exp_name)
             state = {k: part.state_dict() if isinstance(part, torch.nn.Module) else part.detach()
                      for k, part in model.items()}
             sizes = {k: part.sizes for k, part in model.items() if isinstance(part, torch.nn.Module)}
             saved = {"args": asdict(args), **to_device(state, "cpu"), "sizes": sizes}  # loads without a GPU too
-            folder.write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
+            write_atomically(model_path, lambda f: torch.save(saved, f), tensor_bytes(saved))
             print(f"model saved to {model_path}")
-        folder.write_final(self.dir, final_score, args.total_timesteps, time.time() - self.start_time)
+        self.folder.write_final(Final(final_score, args.total_timesteps, time.time() - self.start_time))
         return final_score
 
     def __enter__(self):

@@ -1,5 +1,5 @@
 """The report's runs: every run folder under RUNS_DIR (args.json, evaluations.csv, and where they exist bias.csv,
-familiarity.csv, the TensorBoard scalars of Fig. 5, each read by aeq_utils/run_folder.py), grouped into
+familiarity.csv, the TensorBoard scalars of Fig. 5, each read through its RunFolder), grouped into
 configurations: the rows of the table."""
 import contextlib
 import datetime
@@ -11,15 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
-from aeq_utils import run_folder
-from aeq_utils.errors import UsageError
-from aeq_utils.run_flags import FREE_ON_RESUME
-from aeq_utils.run_folder import ARGS, EVALUATIONS, RunFileError, read_columns, read_scalars, run_folders, warn
+from aeq_repro.run_files import read_columns, read_scalars
+from aeq_utils import versions
+from aeq_utils.console import warn
+from aeq_utils.errors import RunFileError, UsageError
+from aeq_utils.flags import FREE_ON_RESUME
+from aeq_utils.run_folder import ARGS, EVALUATIONS, FAMILIARITY_COLUMNS, default_name_time, run_folders, score
 
-# the instruments' files: {name: (file, the columns the report reads)}
+# the instruments' files: {name: (the RunFolder's file, the columns the report reads)}
 OPTIONAL_CSVS = {
-    "bias": (run_folder.BIAS, ["global_step", "bias_mean", "normalized_bias_mean"]),
-    "familiarity": (run_folder.FAMILIARITY, list(run_folder.FAMILIARITY_COLUMNS))}
+    "bias": (lambda folder: folder.bias_file, ["global_step", "bias_mean", "normalized_bias_mean"]),
+    "familiarity": (lambda folder: folder.familiarity_file, list(FAMILIARITY_COLUMNS))}
 FIG5_TAGS = {"aeq/penalty": "penalty (Q̄ − target)", "aeq/ensemble_mean_q": "ensemble mean Q"}
 # the Args fields a cell does not compare (every other field is the configuration): the folder's, and the
 # flags a resume may change without changing the learning, except the budget (a 100k trial is no 2M run)
@@ -44,15 +46,15 @@ class RunResult:
 
     @property
     def libraries(self):
-        return run_folder.libraries(self.versions)
+        return versions.libraries(self.versions)
 
     @property
     def machines(self):
-        return run_folder.machines(self.versions)
+        return versions.machines(self.versions)
 
     @property
     def score(self):
-        return run_folder.score(self.returns)
+        return score(self.returns)
 
     @property
     def last_step(self):
@@ -72,19 +74,19 @@ class Group:
 
 
 def read_run(folder, optional):
-    """The RunResult of a folder with args.json, or None (warned) when args.json or evaluations.csv is unusable or
-    holds no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
+    """The RunResult of a RunFolder with args.json, or None (warned) when args.json or evaluations.csv is unusable
+    or holds no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
     try:
-        saved = run_folder.read_args(folder)
-        args = saved["args"]
+        saved = folder.read_args()
+        args = saved.args
         env_id, exp_name, seed = str(args["env_id"]), str(args["exp_name"]), args["seed"]
     except (RunFileError, KeyError) as e:
         warn(f"{folder}: {ARGS} unusable ({e}): skipped")
         return None
-    if not (folder / EVALUATIONS).exists():
+    if not folder.evaluations_file.exists():
         warn(f"{folder}: no {EVALUATIONS}: skipped")
         return None
-    evaluations = read_columns(folder / EVALUATIONS, ["global_step", "return_mean"])
+    evaluations = read_columns(folder.evaluations_file, ["global_step", "return_mean"])
     if evaluations is None or len(evaluations["global_step"]) == 0:
         warn(f"{folder}: {EVALUATIONS + ' unusable' if evaluations is None else 'no evaluations yet'}: skipped")
         return None
@@ -95,17 +97,13 @@ def read_run(folder, optional):
              f"{int(evaluations['global_step'][first])}): left out of its cell and the figures")
         return None
     total = args.get("total_timesteps")
-    try:
-        finished = run_folder.finished(folder, total)  # the sweep's done, by the same rule
-    except RunFileError as e:
-        warn(f"{folder}: {e}: taken as unfinished")
-        finished = False
-    config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.get("script")}
-    run = RunResult(folder, env_id, exp_name, seed, total, config, evaluations["global_step"],
-                    evaluations["return_mean"], finished, versions=saved.get("versions"), started=saved.get("started"))
+    finished = folder.finished(total)  # the sweep's done, by the same rule
+    config = {k: v for k, v in args.items() if k not in NOT_CONFIGURATION} | {"script": saved.script}
+    run = RunResult(folder.path, env_id, exp_name, seed, total, config, evaluations["global_step"],
+                    evaluations["return_mean"], finished, versions=saved.versions, started=saved.started)
     if optional:
-        tables = {name: read_columns(folder / file, columns) for name, (file, columns) in OPTIONAL_CSVS.items()
-                  if (folder / file).exists()}
+        tables = {name: read_columns(file(folder), columns) for name, (file, columns) in OPTIONAL_CSVS.items()
+                  if file(folder).exists()}
         run.optional = {name: t for name, t in tables.items() if t is not None and len(t["global_step"])}
         if scalars := read_scalars(folder, FIG5_TAGS):
             run.optional["scalars"] = scalars
@@ -123,7 +121,8 @@ def load_runs(runs_dir, optional=False):
     return runs
 
 
-def show(value):
+def config_value(value):
+    """A configuration's value in a row's label (a list's items apart by commas)."""
     return (",".join(map(str, value)) or "()") if isinstance(value, list) else str(value)
 
 
@@ -141,7 +140,7 @@ def start_time(run):
     in its default folder name; None when neither holds one."""
     with contextlib.suppress(TypeError, ValueError):  # absent, or edited into no time
         return datetime.datetime.fromisoformat(run.started).timestamp()
-    return run_folder.default_name_time(run.folder.name)
+    return default_name_time(run.folder.name)
 
 
 def newest(tries, include_unfinished):
@@ -190,7 +189,7 @@ def group_runs(runs, include_unfinished=False, strict=False):
                           if len({json.dumps(h.config.get(k), sort_keys=True) for h in row}) > 1})
         for g in row:
             g.differs = {k: g.config.get(k, "(absent)") for k in varying}
-            g.label = g.exp_name + (f" [{', '.join(f'{k}={show(v)}' for k, v in g.differs.items())}]"
+            g.label = g.exp_name + (f" [{', '.join(f'{k}={config_value(v)}' for k, v in g.differs.items())}]"
                                     if varying else "")
     for g in groups:
         for r in g.runs:
