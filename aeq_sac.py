@@ -19,9 +19,9 @@ import torch.nn.functional as F
 from aeq_utils.bias import FreshEpisodeBiasMeter
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.checks import check_env, check_run_args
+from aeq_utils.device import choose_device
 from aeq_utils.endings import exit_codes
 from aeq_utils.flags import parse_flags, resume_args
-from aeq_utils.device import choose_device
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp, use_fused_where_it_matches
 from aeq_utils.training_run import Run
@@ -196,8 +196,7 @@ def tanh_gaussian_log_prob(u, mean, log_std, action_scale):
     """log pi(a|s) of a = scale * tanh(u) + bias, u ~ N(mean, std^2), summed over action dimensions.
 
     The change of variables subtracts log(scale * (1 - tanh(u)^2)), written as 2 (log 2 - u - softplus(-2u)),
-    which stays exact near the action bounds (REDQ and CleanRL add 1e-6 inside the log instead, which caps it).
-    """
+    which stays exact near the action bounds (REDQ and CleanRL add 1e-6 inside the log instead, which caps it)."""
     gaussian = -0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)
     log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u)) + torch.log(action_scale)
     return (gaussian - log_det).sum(dim=-1)
@@ -210,8 +209,7 @@ def default_target_entropy(env_id, action_low, action_high):
     the env takes (tanh_gaussian_log_prob includes log scale), so the same target is REDQ's value plus
     sum(log scale): unchanged for actions in [-1, 1]; for Humanoid's [-0.4, 0.4]^17, -2 + 17 log 0.4 = -17.6.
     (REDQ's -2 unshifted lies above the largest entropy a policy can have there, 17 log 0.8 = -3.8, so alpha
-    would grow for the whole run.)
-    """
+    would grow for the whole run.)"""
     name = env_id.split(":")[-1].split("-")[0]
     scale = (np.asarray(action_high, dtype=np.float64) - np.asarray(action_low, dtype=np.float64)) / 2.0
     return TARGET_ENTROPY.get(name, -float(scale.size)) + float(np.log(scale).sum())
@@ -274,8 +272,7 @@ class ReplayBuffer:
 
     `counts[i]` is how often slot i's transition has been drawn; `max_count` (a 0-dim tensor, so reading
     it costs no device sync) is the largest count any transition ever reached, evicted ones included.
-    `num_added` counts every add() (slot i holds add number i + k * capacity).
-    """
+    `num_added` counts every add() (slot i holds add number i + k * capacity)."""
 
     def __init__(self, capacity, obs_dim, act_dim, device="cpu"):
         self.capacity, self.device = capacity, torch.device(device)

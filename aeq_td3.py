@@ -18,9 +18,9 @@ import torch.nn.functional as F
 from aeq_utils.bias import RestoredStateBiasMeter
 from aeq_utils.checkpoint import EpisodeRecorder
 from aeq_utils.checks import check_env, check_run_args
+from aeq_utils.device import choose_device
 from aeq_utils.endings import exit_codes
 from aeq_utils.flags import parse_flags, resume_args
-from aeq_utils.device import choose_device
 from aeq_utils.instruments import Instruments
 from aeq_utils.kernels import ensemble_mlp, use_fused_where_it_matches
 from aeq_utils.training_run import Run

@@ -1,6 +1,5 @@
 """Each run's planned Args (the script's own tyro Args and check_args), the checks of the flags after --, and
 plan_run(): a run's state from its folder and attempt record, which the sweep's planner and the job both call."""
-import dataclasses
 import importlib
 import sys
 from dataclasses import dataclass, field, replace
@@ -10,7 +9,7 @@ from aeq_repro import ledger
 from aeq_repro.grid import ROOT, VARIANTS
 from aeq_repro.ledger import State
 from aeq_utils.errors import EXIT_USAGE, UsageError
-from aeq_utils.flags import flag, parse_flags, saved_args
+from aeq_utils.flags import flag, flags_of, parse_flags, saved_args
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
 from aeq_utils.flags import FREE_ON_RESUME, contradictions
 from aeq_utils.run_folder import CHECKPOINT, RUNS, RunFolder
@@ -28,16 +27,13 @@ def script_module(script):
 def fields_named(extra, script, sweep_flags=()):
     """The Args fields the flags in `extra` set, in any spelling tyro takes (--num-q, --num_q, --num-q=3,
     --no-save-model); UsageError (exit 2) for a flag the script lacks (a hint if the sweep has it)."""
-    types = {f.name: f.type for f in dataclasses.fields(script_module(script).Args)}
-    named = {}
-    for a in (a for a in extra if a.startswith("--")):
-        name = a[2:].split("=", 1)[0].replace("-", "_")
-        if name.startswith("no_") and types.get(name[3:]) in (bool, "bool"):
-            name = name[3:]
-        if name not in types:
-            hint = " (a flag of the sweep: put it before --)" if flag(name) in sweep_flags else ""
-            raise UsageError(f"{a.split('=', 1)[0]} after --: {script} has no such flag{hint}", EXIT_USAGE)
-        named[name] = a.split("=", 1)[0]
+    known, named = flags_of(script_module(script).Args), {}
+    for given in (a.split("=", 1)[0] for a in extra if a.startswith("--")):
+        name = known.get(flag(given[2:]))  # --num_q is --num-q
+        if name is None:
+            hint = " (a flag of the sweep: put it before --)" if flag(given[2:]) in sweep_flags else ""
+            raise UsageError(f"{given} after --: {script} has no such flag{hint}", EXIT_USAGE)
+        named[name] = given
     return named
 
 

@@ -20,7 +20,6 @@ from aeq_utils.errors import UsageError
 from aeq_utils.flags import FREE_ON_RESUME
 from aeq_utils.atomic_files import write_atomically
 from aeq_utils.console import warn
-from aeq_utils.run_folder import CHECKPOINT, RunFolder
 
 
 class Stop:
@@ -28,7 +27,7 @@ class Stop:
     checkpoint of it when checkpoints are on. SIGTERM always waits for the step; Ctrl-C does only while the run
     writes checkpoints, and a second Ctrl-C stops at once."""
     requested = None  # the signal that asked the loop to stop
-    folder = resume = None  # the run's folder once it trains; its resume command when it writes checkpoints
+    folder = resume = None  # the run's RunFolder once it trains; its resume command when it writes checkpoints
 
     @classmethod
     def handle(cls, signum, frame):
@@ -44,7 +43,7 @@ class Stop:
         if cls.resume is None:
             return (f"interrupted: the logs and evaluations.csv written so far are kept in {cls.folder}; the run "
                     "cannot be resumed, it wrote no checkpoints (--checkpoint-frequency K would have allowed it)")
-        if not RunFolder(cls.folder).checkpoint_file.exists():
+        if not cls.folder.checkpoint_file.exists():
             return "interrupted again, before the first checkpoint: the run cannot be resumed"
         return f"interrupted again: the previous checkpoint is kept; continue with: {cls.resume}"
 
@@ -167,26 +166,26 @@ def saved_step(path):
         return None
 
 
-def load_checkpoint(run_dir, args, script):
-    """The run's checkpoint, refused if another script wrote it or it was made with other flags."""
-    path = RunFolder(run_dir).checkpoint_file
+def load_checkpoint(folder, args, script):
+    """The checkpoint of a RunFolder, refused if another script wrote it or it was made with other flags."""
+    path, run_dir, name = folder.checkpoint_file, folder.path, folder.checkpoint_file.name
     if not path.is_file():
-        raise UsageError(f"--resume {run_dir}: no {CHECKPOINT} there (the run had --checkpoint-frequency 0, "
+        raise UsageError(f"--resume {run_dir}: no {name} there (the run had --checkpoint-frequency 0, "
                          "or stopped before its first checkpoint)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as e:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} cannot be read ({e})") from None
+        raise UsageError(f"--resume {run_dir}: {name} cannot be read ({e})") from None
     if not isinstance(ckpt, dict) or ckpt.get("script") != script:
         other = ckpt.get("script") if isinstance(ckpt, dict) else None
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was written by {other}, not {script}")
+        raise UsageError(f"--resume {run_dir}: {name} was written by {other}, not {script}")
     same = {f.name for f in fields(args)} - {"resume", *FREE_ON_RESUME}
     changed = sorted(k for k in same if ckpt["args"].get(k) != getattr(args, k))
     if changed:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} was made with other values of {', '.join(changed)} "
+        raise UsageError(f"--resume {run_dir}: {name} was made with other values of {', '.join(changed)} "
                          "than its args.json")
     if ckpt["global_step"] > args.total_timesteps:
-        raise UsageError(f"--resume {run_dir}: {CHECKPOINT} is at step {ckpt['global_step']}, beyond "
+        raise UsageError(f"--resume {run_dir}: {name} is at step {ckpt['global_step']}, beyond "
                          f"--total-timesteps {args.total_timesteps}")
     return ckpt
 

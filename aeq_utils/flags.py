@@ -24,7 +24,7 @@ def contradictions(saved, given, folder):
     its args.json with the defaults of fields it lacks): any field but resume, except that total_timesteps may
     grow, the other FREE_ON_RESUME fields may change, and run_name may name the folder."""
     out = []
-    for f in fields(saved):
+    for f in dataclasses.fields(saved):
         old, new = getattr(saved, f.name), getattr(given, f.name)
         if f.name == "resume" or new == old or (f.name == "total_timesteps" and new > old):
             continue
@@ -43,16 +43,16 @@ def flag(name):
 
 
 def flags_of(args_class, prefix=""):
-    """Every flag tyro makes of a dataclass: --name for each field, --no-name for a bool, --outer.inner for the
+    """{flag: field} of every flag tyro makes of a dataclass: --name, --no-name for a bool, --outer.inner for the
     fields of a nested dataclass (the sweep's --slurm.partition)."""
-    out = []
+    out = {}
     for f in dataclasses.fields(args_class):
         if dataclasses.is_dataclass(f.type):
-            out += flags_of(f.type, f"{prefix}{f.name}.")
+            out |= flags_of(f.type, f"{prefix}{f.name}.")
             continue
-        out.append(flag(prefix + f.name))
+        out[flag(prefix + f.name)] = prefix + f.name
         if f.type in (bool, "bool"):
-            out.append(flag(f"{prefix}no-{f.name}"))
+            out[flag(f"{prefix}no-{f.name}")] = prefix + f.name
     return out
 
 

@@ -1,12 +1,20 @@
 """The paper's instruments in a real run (Sections 5.3-5.4), as one call of the training loop: the estimation
 bias every --bias-eval-frequency steps into bias.csv, and the tracked slots' familiarity every --track-frequency
-steps into familiarity.csv. Neither changes the run it measures.
+steps into familiarity.csv; and the sampled batch's familiarity into TensorBoard. None changes the run it measures.
 """
 import torch
 
 from aeq_utils.bias import BIAS_SEED_OFFSET
 from aeq_utils.atomic_files import CsvLog
 from aeq_utils.run_folder import FAMILIARITY_COLUMNS, RunFolder
+
+
+def log_batch_familiarity(writer, familiarity, global_step):
+    """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
+    writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
+    levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
+    for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
+        writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
 
 
 class FamiliarityTracker:

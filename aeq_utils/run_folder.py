@@ -3,6 +3,7 @@ layouts of args.json and final.json, when the run is finished, its checkpoint's 
 goes aside and its lock; with the run names' pattern, the score, and which folders under a path are runs. The
 scripts write a folder, scripts/sweep.py plans from it, scripts/report.py reads it, each through here. No torch
 at import (the report's --help stays fast)."""
+import datetime
 import itertools
 import re
 import time
@@ -16,6 +17,7 @@ from aeq_utils.atomic_files import CsvLog, keep_rows_through, read_json, write_j
 from aeq_utils.console import warn
 from aeq_utils.errors import EXIT_BUSY, RunFileError, UsageError
 from aeq_utils.folder_lock import hold
+from aeq_utils.versions import recorded_versions
 
 RUNS = Path("runs")  # the scripts make runs/{run_name} under the current folder
 ARGS, EVALUATIONS, FINAL, CHECKPOINT = "args.json", "evaluations.csv", "final.json", "checkpoint.pt"
@@ -100,9 +102,14 @@ class RunFolder:
     def has_events(self):
         return any(self.path.glob(TENSORBOARD_EVENTS))
 
-    def write_args(self, script, args, versions, started):
-        saved = {"script": script, "args": args, "versions": versions}
-        write_json(self.args_file, saved | ({"started": started} if started else {}))
+    def write_args(self, script, args, computed_on, resumed_at=None):
+        """args.json of a run starting fresh, or resumed at step resumed_at: its versions with one entry more where
+        the resume runs under others (versions.recorded_versions), its start time (UTC) kept."""
+        saved = self.read_args() if resumed_at is not None else None
+        started = saved.started if saved else datetime.datetime.now(datetime.timezone.utc).isoformat()
+        versions = recorded_versions((saved.versions or []) if saved else [], computed_on, resumed_at)
+        write_json(self.args_file, {"script": script, "args": args, "versions": versions}
+                   | ({"started": started} if started else {}))
 
     def read_args(self):
         """args.json as SavedArgs; RunFileError when there is no folder or args.json is missing or unusable."""

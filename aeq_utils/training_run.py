@@ -5,7 +5,6 @@ The scripts' train() makes a `Run`, hands it the components a checkpoint saves (
 per piece of the loop: `log_episode`, `record` (a step's update statistics), `log_training`, `evaluation_due` /
 `log_evaluation`, `maybe_checkpoint`, and `finish`.
 """
-import datetime
 import os
 import sys
 import time
@@ -23,22 +22,14 @@ from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore
 from aeq_utils.console import status_line
 from aeq_utils.device import machine
 from aeq_utils.errors import Stopped, TrainingDiverged
+from aeq_utils.instruments import log_batch_familiarity
 from aeq_utils.memory import check_fits
 from aeq_utils.mujoco_warnings import mujoco_warnings_into
 from aeq_utils.run_folder import SCORE_WINDOW, Evaluation, Final, RunFolder, default_name, score, score_steps
-from aeq_utils.versions import recorded_versions
 
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
 STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
-
-
-def log_familiarity_distribution(writer, familiarity, global_step):
-    """The sampled batch's F: a histogram and its 10/50/90th percentiles (theory/: near 1/H_C in a full buffer)."""
-    writer.add_histogram("aeq/familiarity_batch", familiarity, global_step)
-    levels = torch.tensor([0.1, 0.5, 0.9], device=familiarity.device)
-    for level, value in zip((10, 50, 90), torch.quantile(familiarity.float(), levels).tolist()):
-        writer.add_scalar(f"aeq/familiarity_p{level}", value, global_step)
 
 
 def resume_tensorboard(run_dir, step, scalars):
@@ -87,7 +78,7 @@ class Run:
         self.closers = [self.lock.close]  # what __exit__ closes, last opened first: the lock last
         try:
             if args.resume is not None:
-                self.ckpt = load_checkpoint(self.dir, args, script)
+                self.ckpt = load_checkpoint(self.folder, args, script)
                 self.folder.keep_instrument_rows_through(self.ckpt["global_step"])  # they append
             self.closers.append(mujoco_warnings_into(self.dir).detach)  # not the console, nor MUJOCO_LOG.TXT
             if args.track:
@@ -109,7 +100,7 @@ class Run:
         self.latest, self.eval_rows, self.start_step, wall_time = {}, [], 0, 0.0
         print(f"run folder: {self.dir}", flush=True)
         script = sys.argv[0] if os.path.basename(sys.argv[0]) == f"{self.script}.py" else f"{self.script}.py"
-        Stop.folder = self.dir
+        Stop.folder = self.folder
         Stop.resume = f"python {script} --resume {self.dir}" if args.checkpoint_frequency else None
         if self.ckpt is not None:
             self.start_step, loop = restore_training_state(self.ckpt, self.components, device)
@@ -133,13 +124,8 @@ class Run:
             self.writer.add_text("hyperparameters",
                                  "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         # what scripts/report.py and a resume read back (a resume may have raised --total-timesteps)
-        # "started": when the run started fresh (UTC), kept on resume (the report keeps the newest of a seed's tries)
-        resumed_at, started, history = None, datetime.datetime.now(datetime.timezone.utc).isoformat(), []
-        if self.ckpt is not None:
-            saved = self.folder.read_args()  # checked by flags.resume_args
-            resumed_at, started, history = self.start_step, saved.started, saved.versions or []
-        versions = recorded_versions(history, machine(device), resumed_at)
-        self.folder.write_args(self.script, asdict(replace(args, resume=None)), versions, started)
+        self.folder.write_args(self.script, asdict(replace(args, resume=None)), machine(device),
+                               self.start_step if self.ckpt is not None else None)
         self.evaluations = self.folder.evaluations_log(self.eval_rows)
         self.start_time = time.time() - wall_time
         self.progress = tqdm(range(self.start_step, args.total_timesteps), initial=self.start_step,
@@ -198,7 +184,7 @@ class Run:
         for name, value in self.latest.items():
             self.writer.add_scalar(name, value.item(), global_step)
         self.writer.add_scalar("aeq/max_count", rb.max_count.item(), global_step)
-        log_familiarity_distribution(self.writer, data.familiarity, global_step)
+        log_batch_familiarity(self.writer, data.familiarity, global_step)
         self.writer.add_scalar("charts/SPS", int(global_step / (time.time() - self.start_time)), global_step)
 
     def evaluation_due(self, step):
@@ -222,8 +208,7 @@ class Run:
         if checkpoint_due(step, self.args, stopping):
             self.writer.flush()  # the logs up to the checkpoint are on disk before it is
             loop = {"obs": torch.as_tensor(obs), "evaluations": [list(e) for e in self.eval_rows],
-                    "nonfinite": self.nonfinite,
-                    "latest": self.latest, "wall_time_s": time.time() - self.start_time}
+                    "nonfinite": self.nonfinite, "latest": self.latest, "wall_time_s": time.time() - self.start_time}
             save_checkpoint(self.folder.checkpoint_file,
                             training_state(self.script, step, self.args, self.components, loop, self.device))
         if stopping:

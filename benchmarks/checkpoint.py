@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 from aeq_utils.checkpoint import (load_checkpoint, restore_training_state, save_checkpoint,  # noqa: E402
                                   training_state)
-from aeq_utils.run_folder import CHECKPOINT  # noqa: E402
+from aeq_utils.run_folder import RunFolder  # noqa: E402
 
 ENV_ID, STORED, EPISODE_STEPS = "HalfCheetah-v5", 1_000_000, 999
 
@@ -68,7 +68,7 @@ def main():
     device = torch.device("cuda" if opts.cuda else "cpu")
     args, components, loop = setup(algo, device)
     run_dir = tempfile.mkdtemp(prefix="checkpoint-benchmark-", dir=opts.dir)
-    path = os.path.join(run_dir, CHECKPOINT)
+    path = RunFolder(run_dir).checkpoint_file
     times = {"gather": [], "write": [], "resume": []}
     try:
         for _ in range(opts.rounds):
@@ -78,7 +78,7 @@ def main():
             save_checkpoint(path, state)
             t2 = time.perf_counter()
             del state
-            ckpt = load_checkpoint(run_dir, args, algo.SCRIPT)
+            ckpt = load_checkpoint(RunFolder(run_dir), args, algo.SCRIPT)
             restore_training_state(ckpt, components, device)
             t3 = time.perf_counter()
             del ckpt

@@ -142,7 +142,7 @@ def test_ctrl_c_with_checkpoints_writes_one_and_says_how_to_go_on(td3, checkpoin
 
 def test_a_second_ctrl_c_stops_at_once_and_the_messages_say_what_is_left(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoint.Stop, "requested", None)
-    monkeypatch.setattr(checkpoint.Stop, "folder", tmp_path)
+    monkeypatch.setattr(checkpoint.Stop, "folder", run_folder.RunFolder(tmp_path))
     monkeypatch.setattr(checkpoint.Stop, "resume", None)
     with pytest.raises(KeyboardInterrupt):  # no checkpoints: nothing to wait for
         checkpoint.Stop.handle(signal.SIGINT, None)

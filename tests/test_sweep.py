@@ -1081,7 +1081,7 @@ def test_a_dry_run_gives_each_runs_expected_time_from_its_steps_left_and_the_tot
             "--learning-starts", "1000", "--eval-frequency", "300"]
     (tmp_path / "runs" / "Hopper-v5__TD3__2").mkdir(parents=True)  # stopped at step 2000 of 3000
     run_folder.RunFolder(tmp_path / "runs" / "Hopper-v5__TD3__2").write_args("aeq_td3", dataclasses.asdict(
-        plan_of(argv[:-1] + ["300"])["Hopper-v5__TD3__2"].planned), [], None)
+        plan_of(argv[:-1] + ["300"])["Hopper-v5__TD3__2"].planned), {})
     torch.save({"global_step": 2000}, tmp_path / "runs" / "Hopper-v5__TD3__2" / "checkpoint.pt")
     code, out, err = sweep_main(argv, capsys)
     assert code == 0 and err == "", err
