@@ -85,10 +85,6 @@ class Attempt:
             return self.message
         return f"{self.outcome.value} (exit {self.exit})" + (f": {self.message}" if self.message else "")
 
-    @property
-    def progressed(self):
-        return self.end_step > self.start_step
-
 
 def outcome(exit_code, last_line, finished, stopped):
     """The outcome of a script that ended with exit_code, its output's last line, final.json at its budget or
@@ -172,9 +168,10 @@ def failure_streak(history):
     """The attempts at the end of history that failed without getting past the step they started from."""
     n = 0
     for attempt in reversed(history):
-        if attempt.outcome in COUNTED and not attempt.progressed:
+        progressed = attempt.end_step > attempt.start_step
+        if attempt.outcome in COUNTED and not progressed:
             n += 1
-        elif not (attempt.outcome in NEUTRAL and not attempt.progressed):
+        elif not (attempt.outcome in NEUTRAL and not progressed):
             break
     return n
 

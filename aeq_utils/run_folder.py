@@ -28,7 +28,7 @@ BIAS_COLUMNS = ("global_step", "q_mean", "mc_return_mean", "bias_mean", "bias_st
                 "normalized_bias_std")
 FAMILIARITY_COLUMNS = ("global_step", "index", "transition", "count", "familiarity")
 SCORE_WINDOW = 10  # the paper's score: the mean of a run's last 10 evaluations
-MOVED_ASIDE = ("failed", "mismatched")  # scripts/sweep.py keeps an earlier attempt as runs/NAME.{kind}-N
+MOVED_ASIDE = ("failed", "mismatched")  # scripts/sweep.py keeps an earlier attempt as runs/NAME.{reason}-N
 
 Evaluation = namedtuple("Evaluation", EVALUATION_COLUMNS)  # one row of evaluations.csv
 
@@ -168,10 +168,10 @@ class RunFolder:
 
         return saved_step(self.checkpoint_file)
 
-    def aside(self, kind):
-        """The first free runs/NAME.{kind}-N (kind: one of MOVED_ASIDE), where an earlier attempt's folder is kept."""
-        assert kind in MOVED_ASIDE
-        return next(p for n in itertools.count(1) if not (p := Path(f"{self.path}.{kind}-{n}")).exists())
+    def aside(self, reason):
+        """The first free runs/NAME.{reason}-N (one of MOVED_ASIDE), where an earlier attempt's folder is kept."""
+        assert reason in MOVED_ASIDE
+        return next(p for n in itertools.count(1) if not (p := Path(f"{self.path}.{reason}-{n}")).exists())
 
     def is_moved_aside(self):
         return re.search(rf"\.({'|'.join(MOVED_ASIDE)})-\d+$", self.path.name) is not None

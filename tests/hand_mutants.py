@@ -88,6 +88,13 @@ MUTANTS = {
     "a saved model without its sizes": (
         "aeq_utils/training_run.py", '"sizes": sizes}', '"sizes": {}}',
         ["tests/test_newcomer.py::test_a_model_of_a_changed_width_reloads_from_its_own_file"]),
+    "a run finished whatever its final.json's step": (
+        "aeq_utils/run_folder.py", "return final is not None and final.global_step == total_timesteps",
+        "return final is not None",
+        ["tests/test_sweep.py::test_the_sweep_and_the_report_judge_a_folder_finished_alike"]),
+    "a mistyped flag given no closest flag": (
+        "aeq_utils/flags.py", "difflib.get_close_matches(a, known, n=3, cutoff=0.8)", "[]",
+        ["tests/test_run_safety.py::test_a_mistyped_flag_gets_the_closest_flags_not_its_value_as_a_flag"]),
     "the dry run's learning steps at the random phase's rate": (
         "aeq_repro/estimate.py", "random * random_s + learning * learning_s", "(random + learning) * random_s",
         ["tests/test_sweep.py::"
