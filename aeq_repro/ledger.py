@@ -125,8 +125,7 @@ def read(name):
                                               event.get("job"), event.get("start_step") or 0, host=event.get("host"))
         elif event.get("event") == "end":
             begun = open_.pop(event["attempt"], None) or Attempt(None, None, event["attempt"])
-            recorded = event.get("outcome", event.get("kind"))  # records before 2026-12 name it "kind"
-            ended.append(replace(begun, outcome=Outcome(recorded), exit=event.get("exit"),
+            ended.append(replace(begun, outcome=Outcome(event["kind"]), exit=event.get("exit"),
                                  end_step=event.get("end_step") or 0, message=event.get("message") or ""))
         elif event.get("event") == "reset":  # --rerun-*: the run starts over, and so does its streak
             ended, open_ = [], {}
@@ -144,7 +143,8 @@ def begin(name, how, start_step, job):
 def end(name, begun, outcome, exit_code, end_step, message):
     """Ends the attempt `begun` with its Outcome; returns the ended Attempt."""
     ended = replace(begun, outcome=outcome, exit=exit_code, end_step=end_step or 0, message=message)
-    append(name, event="end", attempt=ended.id, outcome=outcome.value, exit=exit_code, end_step=ended.end_step,
+    # the record's key is "kind", as in every record already written
+    append(name, event="end", attempt=ended.id, kind=outcome.value, exit=exit_code, end_step=ended.end_step,
            message=message)
     return ended
 
