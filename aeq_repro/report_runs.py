@@ -1,5 +1,5 @@
-"""The report's runs: every run folder under RUNS_DIR (args.json, evaluations.csv, and where they exist bias.csv,
-familiarity.csv, the TensorBoard scalars of Fig. 5, each read through its RunFolder), grouped into
+"""The report's runs: every run folder under RUNS_DIR (its flags, evaluations, and where they exist its bias and
+familiarity measurements and the TensorBoard scalars of Fig. 5, each read through its RunFolder), grouped into
 configurations: the rows of the table."""
 import contextlib
 import datetime
@@ -41,8 +41,8 @@ class RunResult:
     returns: np.ndarray  # the return_mean of each evaluation
     finished: bool
     optional: dict = field(default_factory=dict)  # "bias", "familiarity": {column: array}; "scalars": {tag: (x, y)}
-    versions: list | None = None  # args.json's "versions": the libraries, commit and machine, per resume
-    started: str | None = None  # args.json's "started" (UTC), absent in runs made before it was recorded
+    versions: list | None = None  # SavedArgs.versions: the libraries, commit and machine, per resume
+    started: str | None = None  # SavedArgs.started (UTC), None in runs made before it was recorded
 
     @property
     def libraries(self):
@@ -74,8 +74,8 @@ class Group:
 
 
 def read_run(folder, optional):
-    """The RunResult of a RunFolder with args.json, or None (warned) when args.json or evaluations.csv is unusable
-    or holds no evaluation; with optional=True also its bias.csv, familiarity.csv and Fig. 5 scalars."""
+    """The RunResult of a RunFolder with saved flags, or None (warned) when its flags or evaluations are unusable
+    or hold no evaluation; with optional=True also its bias and familiarity CSVs and Fig. 5 scalars."""
     try:
         saved = folder.read_args()
         args = saved.args
@@ -136,7 +136,7 @@ def by_row(groups):
 
 
 def start_time(run):
-    """A run's start as a unix time: args.json's "started", else, in a run made before it was recorded, the time
+    """A run's start as a unix time: SavedArgs.started, else, in a run made before it was recorded, the time
     in its default folder name; None when neither holds one."""
     with contextlib.suppress(TypeError, ValueError):  # absent, or edited into no time
         return datetime.datetime.fromisoformat(run.started).timestamp()
@@ -152,9 +152,9 @@ def newest(tries, include_unfinished):
     if None in times:
         return max(countable, key=lambda r: str(r.folder)), "the last folder by path (one has no start time)"
     if all(r.started for r in countable):
-        rule = "args.json's start time"
+        rule = f"{ARGS}'s start time"
     else:
-        rule = "start time (args.json's, or the folder name's where args.json has none)"
+        rule = f"start time ({ARGS}'s, or the folder name's where {ARGS} has none)"
     return countable[max(range(len(countable)), key=times.__getitem__)], rule
 
 
@@ -201,9 +201,9 @@ def group_runs(runs, include_unfinished=False, strict=False):
         libraries = sorted({lib for r in g.counted for lib in r.libraries})
         if len(libraries) > 1:
             warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
-                 f"({' | '.join(libraries)}); args.json's \"versions\" says which run used which")
+                 f"({' | '.join(libraries)}); {ARGS}'s \"versions\" says which run used which")
         machines = sorted({m for r in g.counted for m in r.machines})
         if len(machines) > 1:  # the same seed gives other numbers on each
             warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made on different machines "
-                 f"({' | '.join(machines)}); args.json's \"versions\" says which run used which")
+                 f"({' | '.join(machines)}); {ARGS}'s \"versions\" says which run used which")
     return sorted(groups, key=lambda g: (g.env_id, g.exp_name, g.label))

@@ -1,5 +1,5 @@
-"""The code, libraries and machine a run computed under: args.json's "versions", one entry per resume under other
-ones, and the short forms the report compares. A same-seed rerun needs the same ones."""
+"""The code, libraries and machine a run computed under: its saved flags' "versions", one entry per resume under
+other ones, and the short forms the report compares. A same-seed rerun needs the same ones."""
 import importlib.metadata
 import os
 import subprocess
@@ -32,7 +32,7 @@ def code_versions():
 
 
 def recorded_versions(history, computed_on, resumed_at=None):
-    """args.json's "versions": [{"from_step": 0, ...}, ...]: `history` (the resumed run's, [] for a fresh one or
+    """SavedArgs.versions: [{"from_step": 0, ...}, ...]: `history` (the resumed run's, [] for a fresh one or
     a run made before versions were recorded), one entry more when a resume (at step resumed_at) runs under other
     versions (warned: the steps after it are not those the first versions give) or on another machine
     (`computed_on`: aeq_utils.device.machine's; the checkpoint's resume warns of a device change)."""
