@@ -56,7 +56,8 @@ def step_times(planned, threads):
 
 def steps_left(plan):
     """(random-phase steps, learning-phase steps) that the plan's run has still to take."""
-    start = (RunFolder(RUNS / plan.run.name).checkpoint_step() or 0) if plan.state in (State.RESUME, State.EXTEND) else 0
+    resumed = plan.state in (State.RESUME, State.EXTEND)
+    start = (RunFolder(RUNS / plan.run.name).checkpoint_step() or 0) if resumed else 0
     total, starts = plan.planned.total_timesteps, plan.planned.learning_starts
     return max(starts - start, 0), total - max(start, starts)
 
