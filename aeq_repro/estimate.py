@@ -2,7 +2,6 @@
 a second on this machine, with the scripts' own agent, buffer and env (benchmarks/speed.py's runners) and the
 torch threads each of its jobs will get; each run's expected wall time from its steps left, and the total for
 --jobs N; and the warnings of a plan that defeats itself (no checkpoint before the end, too few evaluations)."""
-import contextlib
 import datetime
 import heapq
 import time
@@ -23,16 +22,6 @@ NOT_COST = {"seed", "run_name", "exp_name", "resume", "total_timesteps", "learni
             "track_frequency", "save_model", "track", "wandb_project_name", "wandb_entity", "capture_video"}
 
 
-@contextlib.contextmanager
-def torch_threads(n):
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def step_times(planned, threads):
     """(seconds per random-phase step, seconds per learning-phase step) of the planned Args' configuration, on
     the CPU with `threads` torch threads (the device and threads each job gets; a GPU run is not measured)."""
@@ -41,16 +30,21 @@ def step_times(planned, threads):
     fields = {k: v for k, v in asdict(planned).items() if k not in NOT_COST | {"num_q", "buffer_size", "cuda"}}
     runner_class, script_fields = RUNNERS[type(planned).__module__]
     given = {k: fields.pop(k) for k in script_fields}
-    with torch_threads(threads), mujoco_warnings_held():
-        runner = runner_class("ensemble", planned.num_q, *given.values(), torch.device("cpu"), planned.seed,
-                              prefill=RANDOM_PROBE_STEPS, buffer_size=min(planned.buffer_size, PROBE_BUFFER),
-                              **fields)
-        runner.run(1)  # the first step allocates what the later ones reuse
-        steps, start = 0, time.perf_counter()
-        while steps < LEARNING_PROBE_STEPS and time.perf_counter() - start < LEARNING_PROBE_S:
-            runner.run(1)
-            steps += 1
-        runner.env.close()
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with mujoco_warnings_held():
+            runner = runner_class("ensemble", planned.num_q, *given.values(), torch.device("cpu"), planned.seed,
+                                  prefill=RANDOM_PROBE_STEPS, buffer_size=min(planned.buffer_size, PROBE_BUFFER),
+                                  **fields)
+            runner.run(1)  # the first step allocates what the later ones reuse
+            steps, start = 0, time.perf_counter()
+            while steps < LEARNING_PROBE_STEPS and time.perf_counter() - start < LEARNING_PROBE_S:
+                runner.run(1)
+                steps += 1
+            runner.env.close()
+    finally:
+        torch.set_num_threads(threads_before)
     return runner.random_step_s, (time.perf_counter() - start) / steps
 
 

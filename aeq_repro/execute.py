@@ -12,7 +12,7 @@ from aeq_repro import estimate, jobs, live
 from aeq_repro.ledger import FAILED, RERUN_LATER, TO_RUN, Outcome, State
 from aeq_repro.sweep_files import FOLDER, SUBMITIT, SweepFiles
 from aeq_utils.console import warn
-from aeq_utils.errors import EXIT_DISK_FULL, EXIT_ERROR, EXIT_REQUEUE, UsageError
+from aeq_utils.errors import EXIT_DISK_FULL, EXIT_ERROR, EXIT_REQUEUE
 
 
 class Progress:
@@ -122,10 +122,6 @@ def execute_slurm(o, todo, extra, progress, locks):
     return list(running), None
 
 
-def interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def run_plans(o, plans, not_run, extra, locks):
     if not_run:
         print(f"# not run: {not_run}")
@@ -144,10 +140,10 @@ def run_plans(o, plans, not_run, extra, locks):
         if todo:
             slots = o.jobs if o.executor == "local" else o.slurm.array_parallelism or len(todo)
             at_once = f"--jobs {o.jobs}" if o.executor == "local" else f"{slots} at a time"
-            print(f"# expected wall time {estimate.seconds(estimate.makespan([t for t, _ in expected.values()], slots))}"
-                  f" with {at_once}: each configuration's steps measured here for about a second, with {threads} "
-                  f"torch thread{'s' if threads != 1 else ''} as each run gets, on the CPU; evaluations and bias "
-                  "measurements not counted")
+            wall = estimate.makespan([t for t, _ in expected.values()], slots)
+            print(f"# expected wall time {estimate.seconds(wall)} with {at_once}: each configuration's steps measured "
+                  f"here for about a second, with {threads} torch thread{'s' if threads != 1 else ''} as each run "
+                  "gets, on the CPU; evaluations and bias measurements not counted")
         for line in estimate.warnings(plans, o.checkpoint_frequency):
             warn(line)
         return
@@ -157,15 +153,12 @@ def run_plans(o, plans, not_run, extra, locks):
     FOLDER.mkdir(parents=True, exist_ok=True)
     progress = Progress(len(todo), o.status_every)
     # a SIGTERM to the sweep (a batch system, `timeout`) stops it as Ctrl-C does: runs keep their checkpoints
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     outstanding, disk_full = [], None
     try:
         if todo:
             execute = execute_local if o.executor == "local" else execute_slurm
             outstanding, disk_full = execute(o, todo, extra, progress, locks)
-    except UsageError as e:
-        print(e.lines(), file=sys.stderr)
-        sys.exit(e.exit_code)
     except KeyboardInterrupt:  # a second Ctrl-C while the runs write their checkpoints
         sys.exit("interrupted again: the stopped runs finish writing their checkpoints on their own")
     finally:

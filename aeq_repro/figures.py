@@ -54,12 +54,8 @@ def save(plt, fig, path, title):
     return path
 
 
-def returns(run):
-    return run.steps, run.returns
-
-
 # A figure's rows: (y label, a run's curve (steps, values), or None where the run has none)
-RETURNS = [("evaluation return", returns)]
+RETURNS = [("evaluation return", lambda run: (run.steps, run.returns))]
 BIAS = [(label, lambda run, column=column: (run.optional["bias"]["global_step"], run.optional["bias"][column])
          if "bias" in run.optional else None)
         for label, column in (("bias", "bias_mean"), ("normalized bias", "normalized_bias_mean"))]
@@ -68,7 +64,7 @@ BIAS_FILES = {"aeq_td3": ("fig6_bias_td3.png", "Fig. 6"), "aeq_sac": ("fig7_bias
 
 
 def machines_of(g):
-    return " / ".join(sorted({m for r in g.counted for m in r.machines})) or "machine not recorded"
+    return " / ".join(g.machines) or "machine not recorded"
 
 
 def draw_bands(ax, groups, curve):
@@ -82,11 +78,8 @@ def draw_bands(ax, groups, curve):
     for g, data in drawn:
         x, mean, std = mean_std_curve(data)
         color = row_color(g.exp_name)
-        details = []
-        if mixed_n:
-            details.append(f"N = {g.config.get('num_q')}")
-        if mixed_machines:
-            details.append(machines_of(g))
+        details = [f"N = {g.config.get('num_q')}"] if mixed_n else []
+        details += [machines_of(g)] if mixed_machines else []
         details.append(f"{len(data)} seed{'s' if len(data) > 1 else ''}")
         ax.plot(x, mean, color=color, linestyle=styles[id(g)], label=f"{g.label} ({', '.join(details)})")
         ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
@@ -148,7 +141,7 @@ def plot_fig8(groups, path):
     for row, env in enumerate(envs):
         for ax, fixed in zip(axes[row], ("beta_s", "beta_b")):
             draw_bands(ax, [g for g in varied if g.env_id == env and g.config.get(fixed) == 0.5]
-                       + [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env], returns)
+                       + [g for g in groups if g.exp_name == "AEQ-TD3" and g.env_id == env], RETURNS[0][1])
             for g in (g for g in groups if g.exp_name == "TD3" and g.env_id == env and g.counted):
                 ax.axhline(np.mean([r.score for r in g.counted]), color=row_color("TD3"), linestyle="-.",
                            label=f"{g.label} final score")

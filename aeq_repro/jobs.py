@@ -34,27 +34,11 @@ class RunJob(submitit.helpers.Checkpointable):
     the last checkpoint."""
 
     def __init__(self, run, command, cwd, log, env, planned, move_aside=None, job=None):
-        self.run, self.command, self.cwd, self.log, self.env = run, list(command), str(cwd), str(log), dict(env)
+        self.run, self.name, self.command, self.cwd, self.log = run, run.name, list(command), str(cwd), str(log)
+        self.env, self.folder = dict(env), RunFolder(RUNS / run.name)  # relative: in cwd, where the job runs
         self.planned, self.move_aside = planned, move_aside  # move_aside: on the first start only
         self.job = job or uuid.uuid4().hex[:12]  # the attempt record's name for this job, requeued or not
         self._proc = None
-
-    @property
-    def name(self):
-        return self.run.name
-
-    @property
-    def folder(self):
-        return RunFolder(RUNS / self.name)
-
-    def start_over(self):
-        """--rerun-mismatched / --rerun-failed, on the job's first start: the folder aside, the record reset."""
-        folder = self.folder
-        if self.move_aside is not None:
-            if folder.path.exists():
-                os.rename(folder.path, folder.aside(self.move_aside))
-            ledger.reset(self.name, f"--rerun-{self.move_aside}")
-            self.move_aside = None
 
     def __call__(self):
         os.chdir(self.cwd)
@@ -69,6 +53,14 @@ class RunJob(submitit.helpers.Checkpointable):
                               step, str(e))
         with lock:
             return self.attempt(folder, lock)
+
+    def start_over(self):
+        """--rerun-mismatched / --rerun-failed, on the job's first start: the folder aside, the record reset."""
+        if self.move_aside is not None:
+            if self.folder.path.exists():
+                os.rename(self.folder.path, self.folder.aside(self.move_aside))
+            ledger.reset(self.name, f"--rerun-{self.move_aside}")
+            self.move_aside = None
 
     def attempt(self, folder, lock):
         self.start_over()
@@ -156,12 +148,9 @@ def ended(job, run_job):
     record (found by the job's id; closed as lost if it never ended)."""
     if job.exception() is None:
         return job.result()
-    name = run_job.name
-    history, open_ = ledger.read(name)
-    mine = [a for a in open_.values() if a.job == run_job.job]
-    if mine:
-        ledger.close_lost(name, mine, run_job.folder.checkpoint_step(), "its job died without a report")
-        history, _ = ledger.read(name)
+    history, open_ = ledger.read(run_job.name)
+    history += ledger.close_lost(run_job.name, [a for a in open_.values() if a.job == run_job.job],
+                                 run_job.folder.checkpoint_step(), "its job died without a report")
     recorded = next((a for a in reversed(history) if a.job == run_job.job), None)
     if recorded is None:
         return Attempt(Outcome.CRASHED, None, message=last_line(str(job.exception())))

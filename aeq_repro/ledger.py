@@ -10,7 +10,7 @@ import uuid
 from dataclasses import dataclass, replace
 
 from aeq_repro.sweep_files import FOLDER, SweepFiles
-from aeq_utils.console import is_error_line
+from aeq_utils.console import ERROR
 from aeq_utils.errors import (EXIT_BUSY, EXIT_DISK_FULL, EXIT_DIVERGED, EXIT_INTERRUPTED, EXIT_REQUEUE,
                               EXIT_SIGTERM)
 from aeq_utils.run_folder import Final
@@ -97,7 +97,7 @@ def outcome(exit_code, last_line, finished, stopped):
         return BY_EXIT[exit_code]
     if exit_code is not None and exit_code < 0:
         return Outcome.KILLED
-    return Outcome.REFUSED if is_error_line(last_line) else Outcome.CRASHED
+    return Outcome.REFUSED if last_line.startswith(ERROR) else Outcome.CRASHED
 
 
 def append(name, **event):
@@ -149,14 +149,12 @@ def end(name, begun, outcome, exit_code, end_step, message):
     return ended
 
 
-def lost(begun, end_step, why=LOST):
-    """The Attempt of one begun and never ended: its process was killed with its job or sweep."""
-    return replace(begun, outcome=Outcome.LOST, exit=None, end_step=end_step or 0, message=why)
-
-
-def close_lost(name, attempts, end_step, why=LOST):
-    for begun in attempts:
-        end(name, begun, Outcome.LOST, None, end_step, why)
+def close_lost(name, attempts, end_step, why=LOST, record=True):
+    """The Attempts of those begun and never ended (their process was killed with its job or sweep), ended as
+    lost; recorded so unless `record` is False (a dry run writes nothing)."""
+    if record:
+        return [end(name, begun, Outcome.LOST, None, end_step, why) for begun in attempts]
+    return [replace(begun, outcome=Outcome.LOST, exit=None, end_step=end_step or 0, message=why) for begun in attempts]
 
 
 def reset(name, why):

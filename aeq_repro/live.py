@@ -36,16 +36,9 @@ class Locks:
             if dry_run and not path.exists():
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            f = open_lock(path, "a")
-            try:
-                locked = try_lock(f, path)
-            except UsageError:
-                f.close()
-                raise
-            if locked:
-                self.held[name] = f
-            else:
-                f.close()
+            self.held[name] = open_lock(path, "a")  # in held before locking: release() closes it however this ends
+            if not try_lock(self.held[name], path):
+                self.release([name])
                 elsewhere.add(name)
         if dry_run:
             self.release()
@@ -101,14 +94,8 @@ def submitit_alive(pid):
     """Whether pid is a live submitit process (a local job's controller), not a later process given its pid."""
     try:
         return b"submitit" in Path(f"/proc/{pid}/cmdline").read_bytes()
-    except FileNotFoundError:
+    except OSError:  # no such process (where there is no /proc, as on macOS, every pid reads so)
         return False
-    except OSError:  # no /proc: trust the pid alone
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
 
 
 def slurm_states(job_ids):

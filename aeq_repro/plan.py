@@ -9,9 +9,8 @@ from aeq_repro import ledger
 from aeq_repro.grid import ROOT, VARIANTS
 from aeq_repro.ledger import State
 from aeq_utils.errors import EXIT_USAGE, UsageError
-from aeq_utils.flags import flag, flags_of, parse_flags, saved_args
+from aeq_utils.flags import FREE_ON_RESUME, contradictions, flag, flags_of, parse_flags, saved_args
 from aeq_utils.mujoco_warnings import mujoco_warnings_held
-from aeq_utils.flags import FREE_ON_RESUME, contradictions
 from aeq_utils.run_folder import CHECKPOINT, RUNS, RunFolder
 
 SWEEP_FIELDS = ("run_name", "exp_name", "env_id", "seed", "resume", "checkpoint_frequency")  # set per run
@@ -132,7 +131,7 @@ def plan_run(run, planned, command, live=None, rerun_mismatched=False, rerun_fai
     """The run's state, in this order: running (`live`: a description, or None); done or mismatched (the folder
     against the plan); diverged or failed 3 times (its attempt record); extend, resume, rerun or new. The
     sweep's planner calls it, and each run's job again when it starts (a requeued job resumes)."""
-    name, folder = run.name, RunFolder(RUNS / run.name)
+    folder = RunFolder(RUNS / run.name)
     run_dir = folder.path
     if live is not None:
         return Plan(run, State.RUNNING, live)
@@ -144,12 +143,9 @@ def plan_run(run, planned, command, live=None, rerun_mismatched=False, rerun_fai
             return Plan(run, state, note + " (--rerun-mismatched moves it aside and starts it again)")
         return Plan(run, State.RERUN, f"--rerun-mismatched ({note}), moving {run_dir} to "
                                       f"{folder.aside('mismatched')}", planned, command, "mismatched")
-    history, open_ = ledger.read(name)
+    history, open_ = ledger.read(run.name)
     if open_:  # never reported, and not live: killed together with its job or sweep
-        step = folder.checkpoint_step()
-        if not dry_run:
-            ledger.close_lost(name, open_.values(), step)
-        history += [ledger.lost(begun, step) for begun in open_.values()]
+        history += ledger.close_lost(run.name, open_.values(), folder.checkpoint_step(), record=not dry_run)
     last, streak = ledger.last_outcome(history), ledger.failure_streak(history)
     if last is not None and last.outcome is ledger.Outcome.DIVERGED or streak >= ledger.MAX_FAILURES:
         diverged = last.outcome is ledger.Outcome.DIVERGED

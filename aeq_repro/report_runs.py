@@ -45,14 +45,6 @@ class RunResult:
     started: str | None = None  # SavedArgs.started (UTC), None in runs made before it was recorded
 
     @property
-    def libraries(self):
-        return versions.libraries(self.versions)
-
-    @property
-    def machines(self):
-        return versions.machines(self.versions)
-
-    @property
     def score(self):
         return score(self.returns)
 
@@ -71,6 +63,10 @@ class Group:
     label: str = ""  # the row's name: exp_name, and the flags where it differs from the row's other configurations
     differs: dict = field(default_factory=dict)  # those flags
     counted: list = field(default_factory=list)  # the runs in the numbers (finished ones, unless --include-unfinished)
+
+    # the numeric libraries' versions and the machines of its counted runs (versions.libraries, .machines)
+    libraries = property(lambda self: sorted({x for r in self.counted for x in versions.libraries(r.versions)}))
+    machines = property(lambda self: sorted({x for r in self.counted for x in versions.machines(r.versions)}))
 
 
 def read_run(folder, optional):
@@ -198,12 +194,9 @@ def group_runs(runs, include_unfinished=False, strict=False):
                      + ("counted (--include-unfinished)" if include_unfinished
                         else "left out (--include-unfinished counts it)"))
         # pooled, as the seeds of one configuration; said, since a same-seed rerun needs each run's own versions
-        libraries = sorted({lib for r in g.counted for lib in r.libraries})
-        if len(libraries) > 1:
-            warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made under different library versions "
-                 f"({' | '.join(libraries)}); {ARGS}'s \"versions\" says which run used which")
-        machines = sorted({m for r in g.counted for m in r.machines})
-        if len(machines) > 1:  # the same seed gives other numbers on each
-            warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made on different machines "
-                 f"({' | '.join(machines)}); {ARGS}'s \"versions\" says which run used which")
+        # and machine (the same seed gives other numbers on each)
+        for made, found in (("under different library versions", g.libraries), ("on different machines", g.machines)):
+            if len(found) > 1:
+                warn(f"{g.env_id} {g.label or g.exp_name}: its runs were made {made} ({' | '.join(found)}); "
+                     f"{ARGS}'s \"versions\" says which run used which")
     return sorted(groups, key=lambda g: (g.env_id, g.exp_name, g.label))

@@ -1,19 +1,12 @@
 """The report's readers of a run's measurements: a CSV's columns by name and the TensorBoard scalars of a folder,
 each damaged file warned about in a line, never a traceback."""
+import contextlib
 import csv
 
 import numpy as np
 
 from aeq_utils.atomic_files import read_rows
 from aeq_utils.console import warn
-
-
-def numbers(row, columns):
-    """The floats of `columns` in a CSV row ({column: text}), or None when one is no number."""
-    try:
-        return [float(row[c]) for c in columns]
-    except ValueError:
-        return None
 
 
 def read_columns(path, columns):
@@ -28,7 +21,10 @@ def read_columns(path, columns):
     if missing:
         warn(f"{path}: no column {', '.join(missing)}" if header else f"{path}: empty file")
         return None
-    kept = [values for values in (numbers(row, columns) for row in rows) if values is not None]
+    kept = []
+    for row in rows:
+        with contextlib.suppress(ValueError):  # a non-number
+            kept.append([float(row[c]) for c in columns])
     dropped += len(rows) - len(kept)
     if dropped:
         warn(f"{path}: dropped {dropped} truncated or malformed row{'s' if dropped > 1 else ''}")

@@ -85,13 +85,10 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     locks = live.Locks()
     try:
-        try:
-            o, extra, plans, not_run = prepare(argv, locks)
-        except UsageError as e:
-            print(e.lines(), file=sys.stderr)
-            sys.exit(e.exit_code)
+        o, extra, plans, not_run = prepare(argv, locks)
         return run_plans(o, plans, not_run, extra, locks)
+    except UsageError as e:  # bad input, or an executor that cannot start (no srun, sacct failing)
+        print(e.lines(), file=sys.stderr)
+        sys.exit(e.exit_code)
     finally:
         locks.release()
-
-

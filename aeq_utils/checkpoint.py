@@ -97,11 +97,6 @@ class EpisodeRecorder(gym.Wrapper):
         self.action_space.np_random.bit_generator.state = state["action_space_rng"]
 
 
-def checkpoint_due(step, args, stopping):
-    k = args.checkpoint_frequency
-    return k > 0 and (step % k == 0 or step == args.total_timesteps or stopping)
-
-
 def tensor_bytes(obj):
     """The bytes of the tensors in a nested state: about what torch.save writes."""
     if isinstance(obj, torch.Tensor):

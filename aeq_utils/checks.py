@@ -15,20 +15,15 @@ from aeq_utils.sim_state import has_sim_state
 
 MAX_SEED = 2**32 - 1 - 100
 
+
 def check_run_args(args, positive, non_negative):
     """The problems (one line each) the checks of the flags both scripts share find; each script adds its own and
     check_env raises them all together."""
-    problems = []
-    for f in fields(args):
-        value = getattr(args, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            problems.append(f"{flag(f.name)} must be finite, got {value}")
-    for name in positive:
-        if getattr(args, name) <= 0:
-            problems.append(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    for name in non_negative:
-        if getattr(args, name) < 0:
-            problems.append(f"{flag(name)} must not be negative, got {getattr(args, name)}")
+    value = {f.name: getattr(args, f.name) for f in fields(args)}
+    problems = [f"{flag(k)} must be finite, got {v}" for k, v in value.items()
+                if isinstance(v, float) and not math.isfinite(v)]
+    problems += [f"{flag(k)} must be positive, got {value[k]}" for k in positive if value[k] <= 0]
+    problems += [f"{flag(k)} must not be negative, got {value[k]}" for k in non_negative if value[k] < 0]
     if not 0 <= args.seed <= MAX_SEED:  # numpy's global seed takes [0, 2**32); the eval env uses seed + 100
         problems.append(f"--seed must lie in [0, {MAX_SEED}], got {args.seed}")
     if args.run_name is not None and (not args.run_name or os.sep in args.run_name or args.run_name in (".", "..")):

@@ -17,10 +17,6 @@ def error_lines(message):
     return "\n".join(ERROR + line for line in str(message).splitlines())
 
 
-def is_error_line(line):
-    return line.startswith(ERROR)
-
-
 def status_line(step, total, steps_per_s, eta_basis, last_eval):
     """What a run without a terminal prints, e.g. "[status] step 12000/50000 (24%)  38.2 steps/s  ETA 0:16:35
     (learning phase)  last eval 1234.5 at step 10000"; last_eval: (step, return) or None."""

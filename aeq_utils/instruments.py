@@ -34,7 +34,8 @@ class FamiliarityTracker:
     def record(self, global_step, rb):
         added, counts, c_max = rb.slots(self.indices)
         self.log.write([{"global_step": global_step, "index": index, "transition": k, "count": c,
-                         "familiarity": (c - 1) / c_max if c >= 1 else 0.0} for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
+                         "familiarity": (c - 1) / c_max if c >= 1 else 0.0}
+                        for index, k, c in zip(self.indices.tolist(), added.tolist(), counts.tolist()) if k >= 0])
 
 
 class Instruments:

@@ -17,8 +17,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from aeq_utils.atomic_files import write_atomically
-from aeq_utils.checkpoint import (Stop, checkpoint_due, load_checkpoint, restore_training_state, save_checkpoint,
-                                  tensor_bytes, to_device, training_state)
+from aeq_utils.checkpoint import (Stop, load_checkpoint, restore_training_state, save_checkpoint, tensor_bytes,
+                                  to_device, training_state)
 from aeq_utils.console import status_line
 from aeq_utils.device import machine
 from aeq_utils.errors import Stopped, TrainingDiverged
@@ -30,16 +30,6 @@ from aeq_utils.run_folder import SCORE_WINDOW, Evaluation, Final, RunFolder, def
 LOG_EVERY = 100  # steps between TensorBoard writes (each one synchronises with the device)
 WATCHED_LOSSES = ("losses/qf_loss", "losses/actor_loss")  # a NaN or inf in either stops the run
 STATUS_EVERY_S = 300  # without a terminal: a status line at every evaluation and at least this often
-
-
-def resume_tensorboard(run_dir, step, scalars):
-    """A writer that hides what the interrupted run logged from `step` on (it is recomputed). `scalars` were
-    logged at `step` itself before the checkpoint (an evaluation, a bias measurement), but purge_step hides them
-    too, so they are logged again."""
-    writer = SummaryWriter(run_dir, purge_step=step)
-    for tag, value in scalars.items():
-        writer.add_scalar(tag, value, step)
-    return writer
 
 
 def resume_line(step, total, eval_frequency):
@@ -115,8 +105,12 @@ class Run:
             last = self.eval_rows[-1] if self.eval_rows else None
             relog = {"eval/return_mean": last.return_mean} if last and last.global_step == self.start_step else {}
             relog.update(instruments.scalars_at(self.start_step))
-            self.writer = resume_tensorboard(self.dir, self.start_step, relog)
+            # purge_step hides what the interrupted run logged from its step on (recomputed), and with it what it
+            # logged at that step before the checkpoint (an evaluation, a bias measurement): logged again
+            self.writer = SummaryWriter(self.dir, purge_step=self.start_step)
             self.closers.append(self.writer.close)
+            for tag, value in relog.items():
+                self.writer.add_scalar(tag, value, self.start_step)
             print(resume_line(self.start_step, args.total_timesteps, args.eval_frequency), flush=True)
         else:
             self.writer = SummaryWriter(self.dir)
@@ -205,7 +199,8 @@ class Run:
         """Writes the checkpoint when one is due after `step` steps; after a SIGTERM or Ctrl-C (Stop), also stops
         the run."""
         stopping = Stop.requested  # read once: a signal landing after this is handled after the next step
-        if checkpoint_due(step, self.args, stopping):
+        every = self.args.checkpoint_frequency
+        if every > 0 and (step % every == 0 or step == self.args.total_timesteps or stopping):
             self.writer.flush()  # the logs up to the checkpoint are on disk before it is
             loop = {"obs": torch.as_tensor(obs), "evaluations": [list(e) for e in self.eval_rows],
                     "nonfinite": self.nonfinite, "latest": self.latest, "wall_time_s": time.time() - self.start_time}

@@ -19,13 +19,10 @@ def code_versions():
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    try:
-        commit = subprocess.run(["git", "-C", repo, "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                                text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", repo, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
-        ok = commit.returncode == 0 and dirty.returncode == 0
-        versions["commit"] = commit.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if ok else None
+    try:  # the commit alone (--match: no tag matches), "-dirty" where a tracked file differs from it
+        git = subprocess.run(["git", "-C", repo, "describe", "--always", "--abbrev=12", "--dirty", "--match=-"],
+                             capture_output=True, text=True, timeout=10)
+        versions["commit"] = git.stdout.strip() if git.returncode == 0 else None
     except (OSError, subprocess.TimeoutExpired):
         versions["commit"] = None
     return versions

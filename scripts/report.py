@@ -3,16 +3,8 @@
     python scripts/report.py RUNS_DIR [--out DIR] [--format markdown|csv] [--json FILE] [--include-unfinished]
                                       [--strict]
 
-A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py and aeq_sac.py write both); the
-folders scripts/sweep.py moved aside (NAME.failed-N, NAME.mismatched-N) are none. A run's score is the mean of its
-last 10 evaluations; it is finished when its final.json is at its budget. A table cell holds the runs of one
-configuration (one script, env, exp_name, every flag the same but seed, run_name, resume and the flags a resume may
-change, except total_timesteps), each seed once (of a seed's tries the newest, named in a warning; --strict
-refuses): the mean ± sample sd (n - 1) of the scores, their IQM with its 95% percentile bootstrap interval from 5
-seeds on (below: the seeds' range, so named). Unfinished runs are left out, and the cell says so (`(3 of 5 at 2M, 2
-left out)`); --include-unfinished counts them. A run with a non-finite return is left out, with a warning. The
-table goes to stdout; --out DIR also writes DIR/results.md and a figure per table and figure of the paper the runs
-have (docs/reproducing.md lists them). The code is in
+A run is a folder under RUNS_DIR with args.json and evaluations.csv (aeq_td3.py and aeq_sac.py write both). What
+a cell holds, how it is scored and which figures --out writes: docs/reproducing.md, "The report". The code is in
 aeq_repro/ (report_runs, run_files, tables, figures), aeq_utils/run_folder.py and theory/measured.py.
 """
 import argparse

@@ -62,7 +62,8 @@ MUTANTS = {
         "aeq_repro/tables.py", "CONFIDENCE_LEVEL = 0.95", "CONFIDENCE_LEVEL = 0.90",
         ["tests/test_report.py::test_the_iqm_interval_is_a_95_percent_percentile_bootstrap_of_the_iqm"]),
     "no warning for a cell of two library versions": (
-        "aeq_repro/report_runs.py", "if len(libraries) > 1:", "if False:",
+        "aeq_repro/report_runs.py", '"under different library versions", g.libraries',
+        '"under different library versions", []',
         ["tests/test_report.py::test_a_cell_of_runs_under_other_library_versions_is_pooled_and_said"]),
     "a resume under other versions recorded as if nothing changed": (
         "aeq_utils/versions.py", "if before == now:", "if True:",
@@ -79,7 +80,7 @@ MUTANTS = {
         "aeq_repro/report_runs.py", "if len(nonfinite):", "if False:",
         ["tests/test_report.py::test_a_non_finite_return_leaves_its_run_out_of_its_cell_and_the_figures"]),
     "no warning for a cell of runs on two machines": (
-        "aeq_repro/report_runs.py", "if len(machines) > 1:", "if False:",
+        "aeq_repro/report_runs.py", '"on different machines", g.machines', '"on different machines", []',
         ["tests/test_report.py::"
          "test_a_cell_of_runs_made_on_other_machines_is_said_and_old_runs_without_a_machine_load"]),
     "an edited layers left to the fused kernel": (
