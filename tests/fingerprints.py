@@ -49,10 +49,10 @@ def cases():
     return out
 
 
-# the cases the default suite runs (a minute less than all 16): the plain run of each script, with the
-# instruments, and resumed
-DEFAULT_CASES = tuple(f"{script}/{case}" for script in SCRIPT_ARGS
-                      for case in ("aeq", "aeq+instruments", "aeq+instruments+resumed"))
+# the cases the default suite runs (a minute less than all 16): the plain run of each script, and the instrumented
+# one resumed, whose files are those recorded for the uninterrupted instrumented case as well
+DEFAULT_CASES = tuple(f"{script}/{case}" for script in SCRIPT_ARGS for case in ("aeq", "aeq+instruments+resumed"))
+RESUMED = "+resumed"  # a case's name with it: the uninterrupted case's name without it
 
 
 def cpu_hardware():

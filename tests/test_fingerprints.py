@@ -2,8 +2,10 @@
 aeq_utils/ was split out of the scripts (tests/fingerprints.py says what they cover), and the invariants that hold
 on any machine (instruments and a resume never change a run's evaluations; each target is another run).
 
-The default suite runs fingerprints.DEFAULT_CASES, the plain, instrumented and resumed run of each script;
-`pytest -m fingerprints` all 16 cases (every --q-target), as `python tests/fingerprints.py` does."""
+The default suite runs fingerprints.DEFAULT_CASES, the plain run of each script and its instrumented run resumed
+(which stands for the uninterrupted instrumented run too: the recorded files are the same, and test_checkpoint.py
+checks a resume against the uninterrupted run on any machine); `pytest -m fingerprints` all 16 cases (every
+--q-target), as `python tests/fingerprints.py` does."""
 import pytest
 
 import fingerprints as fp
@@ -24,14 +26,16 @@ def got():
 
 def test_runs_match_the_fingerprints_recorded_before_the_refactor(got):
     check_against_recorded(got)
+    # a resumed case writes the files recorded for its uninterrupted case
+    check_against_recorded({name.removesuffix(fp.RESUMED): files for name, files in got.items()
+                            if name.endswith(fp.RESUMED)})
 
 
 def test_instruments_and_a_resume_never_change_the_run(got):
     for script in fp.SCRIPT_ARGS:
-        plain = got[f"{script}/aeq"]
-        assert got[f"{script}/aeq+instruments"]["evaluations.csv"] == plain["evaluations.csv"]
-        assert set(got[f"{script}/aeq+instruments"]) == set(fp.CSVS)
-        assert got[f"{script}/aeq+instruments+resumed"] == got[f"{script}/aeq+instruments"]
+        measured = got[f"{script}/aeq+instruments{fp.RESUMED}"]
+        assert measured["evaluations.csv"] == got[f"{script}/aeq"]["evaluations.csv"]
+        assert set(measured) == set(fp.CSVS)
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +47,8 @@ def got_all(got):
 def test_every_case_matches_the_fingerprints(got_all):
     assert set(got_all) == set(fp.cases())
     check_against_recorded(got_all)
+    for name in (n for n in got_all if n.endswith(fp.RESUMED)):  # on any machine: a resume changes no file
+        assert got_all[name] == got_all[name.removesuffix(fp.RESUMED)]
 
 
 @pytest.mark.fingerprints
