@@ -42,17 +42,16 @@ class RunJob(submitit.helpers.Checkpointable):
 
     def __call__(self):
         os.chdir(self.cwd)
-        folder = self.folder
         try:
-            lock = folder.hold()
+            lock = self.folder.hold()
         except UsageError as e:
             if e.exit_code != EXIT_BUSY:
                 raise
-            step = folder.checkpoint_step()
+            step = self.folder.checkpoint_step()
             return ledger.end(self.name, ledger.begin(self.name, None, step, self.job), Outcome.BUSY, EXIT_BUSY,
                               step, str(e))
         with lock:
-            return self.attempt(folder, lock)
+            return self.attempt(lock)
 
     def start_over(self):
         """--rerun-mismatched / --rerun-failed, on the job's first start: the folder aside, the record reset."""
@@ -62,24 +61,24 @@ class RunJob(submitit.helpers.Checkpointable):
             ledger.reset(self.name, f"--rerun-{self.move_aside}")
             self.move_aside = None
 
-    def attempt(self, folder, lock):
+    def attempt(self, lock):
         self.start_over()
         plan = plan_run(self.run, self.planned, self.command)
         if plan.state is State.DONE:
-            return Attempt(Outcome.DONE, plan.state, exit=0, message=plan.note, final=folder.final())
+            return Attempt(Outcome.DONE, plan.state, exit=0, message=plan.note, final=self.folder.final())
         if plan.state not in TO_RUN:  # it changed since the sweep planned it: mismatched, say
             return Attempt(Outcome.REFUSED, plan.state, message=f"found {plan.state} when its job started: {plan.note}")
         if plan.state is State.RERUN:
-            os.rename(folder.path, folder.aside("failed"))  # keep what the failed attempt wrote
+            os.rename(self.folder.path, self.folder.aside("failed"))  # keep what the failed attempt wrote
         if SweepFiles(self.name).stop_request.exists():  # the sweep was stopped before this job started its script
             return Attempt(Outcome.STOPPED, plan.state, message="stopped before its script started")
-        begun = ledger.begin(self.name, plan.state, folder.checkpoint_step(), self.job)
+        begun = ledger.begin(self.name, plan.state, self.folder.checkpoint_step(), self.job)
         rc, message, stopped = self.run_script(plan.command, plan.state, lock)
-        outcome = ledger.outcome(rc, message, folder.finished(self.planned.total_timesteps), stopped)
-        ended = ledger.end(self.name, begun, outcome, rc, folder.checkpoint_step(), message)
+        outcome = ledger.outcome(rc, message, self.folder.finished(self.planned.total_timesteps), stopped)
+        ended = ledger.end(self.name, begun, outcome, rc, self.folder.checkpoint_step(), message)
         if outcome in (Outcome.STOPPED, Outcome.INTERRUPTED) and os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
             time.sleep(REQUEUE_WAIT_S)  # stopped by Slurm's SIGTERM: submitit's requeue signal may follow
-        return replace(ended, final=folder.final()) if outcome is Outcome.DONE else ended
+        return replace(ended, final=self.folder.final()) if outcome is Outcome.DONE else ended
 
     def run_script(self, command, how, lock):
         """(exit code, the last line of its output, whether the sweep asked it to stop)."""

@@ -125,7 +125,8 @@ def read(name):
                                               event.get("job"), event.get("start_step") or 0, host=event.get("host"))
         elif event.get("event") == "end":
             begun = open_.pop(event["attempt"], None) or Attempt(None, None, event["attempt"])
-            ended.append(replace(begun, outcome=Outcome(event["kind"]), exit=event.get("exit"),
+            recorded = event.get("kind", event.get("outcome"))  # "outcome": the records of d43df62 to b91c6c3
+            ended.append(replace(begun, outcome=Outcome(recorded), exit=event.get("exit"),
                                  end_step=event.get("end_step") or 0, message=event.get("message") or ""))
         elif event.get("event") == "reset":  # --rerun-*: the run starts over, and so does its streak
             ended, open_ = [], {}

@@ -530,6 +530,19 @@ def test_a_finished_run_is_done_whatever_its_record_says(tmp_path, monkeypatch):
     assert str(plan_of(TD3_ARGS)[NAME].state) == "diverged"
 
 
+def test_a_record_of_the_commits_that_named_an_outcome_outcome_reads_back(tmp_path, monkeypatch):
+    """d43df62 to b91c6c3 wrote an ended attempt's outcome under "outcome", every other commit under "kind"."""
+    monkeypatch.chdir(tmp_path)
+    sweep_files.FOLDER.mkdir(parents=True)
+    sweep_files.SweepFiles(NAME).attempts.write_text("".join(json.dumps(e) + "\n" for e in (
+        {"event": "begin", "attempt": "a", "how": "new", "start_step": 0},
+        {"event": "end", "attempt": "a", "outcome": "crashed", "exit": 1, "end_step": 0},
+        {"event": "begin", "attempt": "b", "how": "resume", "start_step": 0},
+        {"event": "end", "attempt": "b", "kind": "stopped", "exit": 75, "end_step": 100})))
+    history, open_ = ledger.read(NAME)
+    assert not open_ and [a.outcome for a in history] == [Outcome.CRASHED, Outcome.STOPPED]
+
+
 def test_an_attempt_that_never_reported_counts_as_a_failure(tmp_path, monkeypatch):
     """Its job or sweep was killed (SIGKILL, a node lost) before the attempt could be recorded."""
     monkeypatch.chdir(tmp_path)
